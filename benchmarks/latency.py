@@ -28,10 +28,10 @@ import numpy as np
 import zenoh
 from master_work import run_master_loop
 
-from bridge.demo import free_port
-from bridge.link import LinkSettings
-from bridge.messages import MasterToSlave
-from bridge.transport import Inbox, ShimPump, TransportConfig, control_publisher, open_session
+from bridge.app.demo import free_port
+from bridge.net.transport import Inbox, ShimPump, TransportConfig, control_publisher, open_session
+from bridge.wire.link import LinkSettings
+from bridge.wire.messages import MasterToSlave
 
 
 def pong(endpoint: str) -> None:

@@ -9,8 +9,8 @@ import time
 
 from bridge.control.master import MasterController
 from bridge.control.params import ControlParams
-from bridge.logs import SessionLog
-from bridge.recorder import Recorder
+from bridge.logs.session import SessionLog
+from bridge.logs.writer import Recorder
 from bridge.services.loop import PeriodicLoop
 from sim_backends.drivers import SimHapticStation
 

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 from master_work import run_master_loop
 
-from bridge.logs import SessionLog
-from bridge.messages import MasterToSlave
-from bridge.recorder import Recorder
+from bridge.logs.session import SessionLog
+from bridge.logs.writer import Recorder
+from bridge.wire.messages import MasterToSlave
 
 
 def throughput(n: int, d: Path) -> float:

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.demo import free_port
-from bridge.logs import read_log
-from bridge.messages import SlaveToMaster
-from bridge.replay import republish, select
+from bridge.app.demo import free_port
+from bridge.logs.reader import read_log
+from bridge.logs.replay import republish, select
+from bridge.net.transport import TransportConfig, open_session
 from bridge.sim import SimConfig, simulate
-from bridge.transport import TransportConfig, open_session
+from bridge.wire.messages import SlaveToMaster
 
 
 def main() -> None:

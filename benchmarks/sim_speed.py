@@ -17,7 +17,7 @@ import statistics
 import time
 
 from bridge.sim import SimConfig, simulate
-from bridge.units import NS_PER_S
+from bridge.wire.units import NS_PER_S
 
 
 def bare_loop(duration_s: float, master_hz: float, slave_hz: float) -> float:

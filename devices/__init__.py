@@ -1,5 +1,5 @@
 """Device interfaces and (in later releases) real drivers. See `devices.interfaces`."""
 
-from .interfaces import DeviceError, ForceSensor, HapticDevice, Robot
+from devices.interfaces import DeviceError, ForceSensor, HapticDevice, Robot
 
 __all__ = ["DeviceError", "ForceSensor", "HapticDevice", "Robot"]

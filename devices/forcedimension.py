@@ -46,7 +46,7 @@ from collections.abc import Callable
 from types import ModuleType, TracebackType
 from typing import Any
 
-from .interfaces import DeviceError, HapticDevice, Vec3
+from devices.interfaces import DeviceError, HapticDevice, Vec3
 
 log = logging.getLogger(__name__)
 

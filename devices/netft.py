@@ -25,7 +25,7 @@ import time
 from collections import deque
 from typing import NamedTuple
 
-from .interfaces import DeviceError, ForceSensor, Vec3
+from devices.interfaces import DeviceError, ForceSensor, Vec3
 
 log = logging.getLogger(__name__)
 

@@ -44,10 +44,8 @@ def case_id(case: tuple) -> str:
 def _cli_main():
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
-    try:
-        from bridge.app.cli import main
-    except ImportError:
-        from bridge.cli import main  # the layout before the restructuring step
+    from bridge.app.cli import main
+
     return main
 
 

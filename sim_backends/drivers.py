@@ -17,12 +17,11 @@ import dataclasses
 import numpy as np
 
 from devices.interfaces import ForceSensor, HapticDevice, Robot, Vec3
-
-from .environments import Environment, make_environment
-from .haptic import SimHapticDevice
-from .operator import TASKS, Phase, SimOperator, Subject
-from .robot import SimRobot
-from .sensor import SimForceSensor
+from sim_backends.environments import Environment, make_environment
+from sim_backends.haptic import SimHapticDevice
+from sim_backends.operator import TASKS, Phase, SimOperator, Subject
+from sim_backends.robot import SimRobot
+from sim_backends.sensor import SimForceSensor
 
 HAPTIC_SUBSTEP_NS = 250_000  # the simulator's 4 kHz
 ROBOT_SUBSTEP_NS = 1_000_000

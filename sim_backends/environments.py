@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
-from bridge.units import K_ENV_QUADRATIC, MM
+from bridge.wire.units import K_ENV_QUADRATIC, MM
 
 Vec3 = tuple[float, float, float]
 _ZERO: Vec3 = (0.0, 0.0, 0.0)

@@ -30,7 +30,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from bridge.units import BOX_WIDTH, F_TARGET, MM, NS_PER_S
+from bridge.wire.units import BOX_WIDTH, F_TARGET, MM, NS_PER_S
 
 Vec3 = tuple[float, float, float]
 

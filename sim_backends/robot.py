@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from bridge.units import SLAVE_LAG_S
+from bridge.wire.units import SLAVE_LAG_S
 from devices.interfaces import Robot, Vec3
 
 

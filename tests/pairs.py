@@ -13,8 +13,8 @@ from pathlib import Path
 
 import zenoh
 
-from bridge.demo import free_port
-from bridge.transport import TransportConfig, open_session
+from bridge.app.demo import free_port
+from bridge.net.transport import TransportConfig, open_session
 
 
 class Pair:

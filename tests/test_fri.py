@@ -17,8 +17,9 @@ import time
 import numpy as np
 import pytest
 
-from devices.fri import FRIRobot
-from devices.fri_proto import (
+from devices.fri.driver import FRIRobot
+from devices.fri.kinematics import HOME, IIWA14, IiwaKinematics
+from devices.fri.protocol import (
     COMMAND_MESSAGE_ID,
     MONITORING_MESSAGE_ID,
     ClientCommandMode,
@@ -34,8 +35,7 @@ from devices.fri_proto import (
     encode_monitoring,
 )
 from devices.interfaces import DeviceError
-from devices.kinematics import HOME, IIWA14, IiwaKinematics
-from sim_backends.fri_sim import SimKukaController
+from sim_backends.standins.fri import SimKukaController
 
 S = SessionState
 Q = ConnectionQuality

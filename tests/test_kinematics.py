@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from devices.kinematics import (
+from devices.fri.kinematics import (
     HOME,
     IIWA7,
     IIWA14,

@@ -17,8 +17,8 @@ import time
 import numpy as np
 import pytest
 
-from bridge.link import JITTER_DISTRIBUTIONS, LinkSettings, LinkShim
-from bridge.transport import ShimPump, parse_link_query
+from bridge.net.transport import ShimPump, parse_link_query
+from bridge.wire.link import JITTER_DISTRIBUTIONS, LinkSettings, LinkShim
 
 MS = 1_000_000  # ns
 N = 20_000  # messages in the statistical tests, one every 1 ms

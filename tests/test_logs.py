@@ -14,10 +14,10 @@ import pytest
 from mcap.reader import make_reader
 from pairs import Pair
 
-from bridge.logs import read_log
-from bridge.messages import SlaveToMaster
+from bridge.logs.reader import read_log
+from bridge.net.transport import TransportConfig, open_session
 from bridge.sim import SimConfig, simulate
-from bridge.transport import TransportConfig, open_session
+from bridge.wire.messages import SlaveToMaster
 
 
 def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -106,7 +106,7 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
     import msgpack
     from mcap.writer import Writer
 
-    from bridge.logs import TICKS
+    from bridge.logs.session import TICKS
     bad = tmp_path / "tampered.mcap"
     msgs, meta, _ = read_log(sim_log)
     with open(sim_log, "rb") as fin, open(bad, "wb") as fout:
@@ -143,7 +143,7 @@ def test_replay_reproduces_recorded_timing_and_rate(sim_log, tmp_path):
     msgs, _, _ = read_log(sim_log)
     rec_t = np.array(sorted(m.log_time for m in msgs
                             if m.topic == "/s2m/state" and m.metadata["direction"] == "tx"))
-    port = __import__("bridge.demo", fromlist=["free_port"]).free_port()
+    port = __import__("bridge.app.demo", fromlist=["free_port"]).free_port()
     ep = f"tcp/127.0.0.1:{port}"
     for rate in (1.0, 2.0):
         pair = f"replay{os.getpid()}r{int(rate)}"

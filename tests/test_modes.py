@@ -12,7 +12,7 @@ import pytest
 from bridge.control.master import MasterController, MasterMode
 from bridge.control.params import ControlParams, Scheme
 from bridge.control.slave import SlaveController, SlaveMode
-from bridge.messages import MasterToSlave, SlaveToMaster
+from bridge.wire.messages import MasterToSlave, SlaveToMaster
 
 DT = 1e-3
 DT_NS = 1_000_000

@@ -24,7 +24,7 @@ from devices.netft import (
     unpack_record,
     unpack_request,
 )
-from sim_backends.netft_sim import SimNetFT
+from sim_backends.standins.netft import SimNetFT
 
 LOCAL = "127.0.0.1"
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from pairs import Pair
 
-from bridge.messages import MasterToSlave, SlaveToMaster
+from bridge.wire.messages import MasterToSlave, SlaveToMaster
 
 
 @pytest.fixture
@@ -60,7 +60,7 @@ def test_demo_end_to_end_two_processes(tmp_path):
     # eq. (9)-(12) across the network, tick by tick from the master's log: at every
     # stiffness update the rendered force changes only as the OLD spring predicts for the
     # master's motion since the previous tick, f - f_prev = -k_old (x - x_prev)
-    from bridge.logs import iter_ticks, read_log
+    from bridge.logs.reader import iter_ticks, read_log
 
     ticks = list(iter_ticks(read_log(tmp_path / "master.mcap")[0], "/master/tick"))
     checked = 0

@@ -17,8 +17,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.clock import VirtualClock
-from bridge.messages import (
+from bridge.net.transport import Inbox
+from bridge.wire.clock import VirtualClock
+from bridge.wire.messages import (
     INT_MAX,
     MAX_MESSAGE_BYTES,
     SCHEMA_VERSION,
@@ -28,7 +29,6 @@ from bridge.messages import (
     SlaveToMaster,
     WireError,
 )
-from bridge.transport import Inbox
 
 CLASSES = (MasterToSlave, SlaveToMaster, SlaveTelemetry)
 KINDS = {"size", "undecodable", "shape", "version", "type", "range", "nonfinite"}

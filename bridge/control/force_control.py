@@ -14,7 +14,7 @@ convention).
 
 from __future__ import annotations
 
-from .estimators import ForgettingRLS
+from bridge.control.estimators import ForgettingRLS
 
 
 class AdaptiveForceController:

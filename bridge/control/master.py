@@ -10,15 +10,15 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-from ..messages import MasterToSlave, SlaveToMaster, Vec3
-from .force_models import (
+from bridge.control.force_models import (
     AdaptiveSpring,
     DirectReflection,
     FixedReferenceSpring,
     ForceModel,
     rate_limit,
 )
-from .params import ControlParams, Scheme
+from bridge.control.params import ControlParams, Scheme
+from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
 
 class MasterMode(IntEnum):

@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 
-from ..units import K_F_FORCE_GAIN, K_RLS_INITIAL, RLS_FORGETTING
+from bridge.wire.units import K_F_FORCE_GAIN, K_RLS_INITIAL, RLS_FORGETTING
 
 SENSOR_NOISE_STD_N = 0.01
 """Simulated F/T noise (1 sigma) along the normal; the ATI Gamma's Fz resolution is

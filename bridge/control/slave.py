@@ -24,10 +24,10 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-from ..messages import MasterToSlave, SlaveToMaster, Vec3
-from .estimators import ForgettingRLS, SegmentStiffnessEstimator
-from .force_control import AdaptiveForceController
-from .params import ControlParams, Scheme, along, with_normal
+from bridge.control.estimators import ForgettingRLS, SegmentStiffnessEstimator
+from bridge.control.force_control import AdaptiveForceController
+from bridge.control.params import ControlParams, Scheme, along, with_normal
+from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
 MAX_DT_PERIODS = 5
 """A control step longer than this many nominal periods is taken as one period."""

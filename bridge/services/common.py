@@ -15,8 +15,7 @@ from pathlib import Path
 
 import zenoh
 
-from ..link import LinkSettings
-from ..transport import (
+from bridge.net.transport import (
     Keys,
     RoleEndpoints,
     ShimPump,
@@ -25,6 +24,7 @@ from ..transport import (
     control_publisher,
     open_session,
 )
+from bridge.wire.link import LinkSettings
 
 
 def setup_logging(role: str, verbose: bool = False) -> logging.Logger:
@@ -114,9 +114,9 @@ def open_session_log(path: Path | None, role: str, cfg, boot: int):
         return None, None
     import platform
 
-    from .. import __version__
-    from ..logs import SessionLog, jsonable
-    from ..recorder import Recorder
+    from bridge import __version__
+    from bridge.logs.session import SessionLog, jsonable
+    from bridge.logs.writer import Recorder
 
     rec = Recorder(path)
     rec.metadata("run", {
@@ -151,8 +151,8 @@ class ServiceBase:
 
     def __init__(self, cfg, out: Path | None, log_path: Path | None, rate_hz: float,
                  controller_cls, rx_cls, spin_us: float = 200.0) -> None:
-        from ..transport import Inbox
-        from .loop import PeriodicLoop
+        from bridge.net.transport import Inbox
+        from bridge.services.loop import PeriodicLoop
 
         self.cfg, self.out, self.log_path = cfg, out, log_path
         self.boot = new_boot_id()
@@ -170,7 +170,7 @@ class ServiceBase:
     def run(self, stop) -> dict:
         """Open the log, run the service, close the log whatever happens (a device or
         transport that fails at start leaves a complete, if short, log)."""
-        from ..logs import control_metadata
+        from bridge.logs.session import control_metadata
 
         cfg = self.cfg
         try:

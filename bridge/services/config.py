@@ -10,13 +10,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from devices.registry import DriverConfig, driver_config
-
-from ..config import ConfigError, build, load_toml
-from ..control.params import ControlParams
-from ..control.watchdog import ArrivalWatchdog
-from ..link import LinkSettings
-from ..transport import TransportConfig
+from bridge.app.registry import DriverConfig, driver_config
+from bridge.control.params import ControlParams
+from bridge.control.watchdog import ArrivalWatchdog
+from bridge.net.transport import TransportConfig
+from bridge.wire.config import ConfigError, build, load_toml
+from bridge.wire.link import LinkSettings
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 

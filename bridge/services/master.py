@@ -14,17 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
-from devices.registry import make_haptic
+from bridge.app.registry import make_haptic
+from bridge.control.master import MasterController
+from bridge.control.metrics import EnergyMeter, compute_metrics
+from bridge.control.params import along
+from bridge.net.transport import TransportError
+from bridge.services.common import Endpoint, ServiceBase
+from bridge.services.config import MasterServiceConfig
+from bridge.wire.messages import SlaveToMaster
+from bridge.wire.units import F_TARGET
 from sim_backends.operator import TASKS
-
-from ..control.master import MasterController
-from ..control.metrics import EnergyMeter, compute_metrics
-from ..control.params import along
-from ..messages import SlaveToMaster
-from ..transport import TransportError
-from ..units import F_TARGET
-from .common import Endpoint, ServiceBase
-from .config import MasterServiceConfig
 
 log = logging.getLogger("ammt.master")
 

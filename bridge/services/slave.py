@@ -13,14 +13,13 @@ import math
 import threading
 from pathlib import Path
 
-from devices.registry import make_robot_and_sensor
-
-from ..control.params import along
-from ..control.slave import SlaveController
-from ..messages import MasterToSlave, SlaveTelemetry
-from ..transport import control_publisher
-from .common import Endpoint, ServiceBase
-from .config import SlaveServiceConfig
+from bridge.app.registry import make_robot_and_sensor
+from bridge.control.params import along
+from bridge.control.slave import SlaveController
+from bridge.net.transport import control_publisher
+from bridge.services.common import Endpoint, ServiceBase
+from bridge.services.config import SlaveServiceConfig
+from bridge.wire.messages import MasterToSlave, SlaveTelemetry
 
 log = logging.getLogger("ammt.slave")
 

@@ -1,5 +1,5 @@
 """The lockstep simulator: a whole teleoperation session in virtual time."""
 
-from .simulator import SimConfig, SimResult, simulate
+from bridge.sim.simulator import SimConfig, SimResult, simulate
 
 __all__ = ["SimConfig", "SimResult", "simulate"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .simulator import COLUMNS, SimResult
+from bridge.sim.simulator import COLUMNS, SimResult
 
 
 def write_csv(result: SimResult, path: Path) -> Path:

@@ -18,17 +18,16 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.control.master import MasterController
+from bridge.control.metrics import EnergyMeter, Metrics, compute_metrics
+from bridge.control.params import ControlParams, Scheme, along
+from bridge.control.slave import SlaveController
+from bridge.wire.link import LinkSettings, LinkShim
+from bridge.wire.messages import newest
+from bridge.wire.units import MASTER_RATE_HZ, NS_PER_S, SLAVE_RATE_HZ
 from sim_backends.drivers import SimHapticStation, SimRobotDriver, SimSensorDriver, SimWorld
 from sim_backends.environments import Environment, make_environment
 from sim_backends.operator import TASKS, Phase, Subject
-
-from ..control.master import MasterController
-from ..control.metrics import EnergyMeter, Metrics, compute_metrics
-from ..control.params import ControlParams, Scheme, along
-from ..control.slave import SlaveController
-from ..link import LinkSettings, LinkShim
-from ..messages import newest
-from ..units import MASTER_RATE_HZ, NS_PER_S, SLAVE_RATE_HZ
 
 COLUMNS = (
     "t_s", "x_m", "x_s", "x_m_tan", "x_s_tan", "f_m", "f_md", "f_e", "f_e_true", "k_md",
@@ -107,9 +106,9 @@ class SimResult:
 
 
 def _open_log(path, cfg: SimConfig, params: ControlParams, dt_m: float, dt_s: float):
-    from .. import __version__
-    from ..logs import SessionLog, control_metadata, jsonable
-    from ..recorder import Recorder
+    from bridge import __version__
+    from bridge.logs.session import SessionLog, control_metadata, jsonable
+    from bridge.logs.writer import Recorder
 
     rec = Recorder(path, clock_offset_ns=0)
     rec.metadata("clock", {"log_time": "virtual time of the simulator, ns from 0"})

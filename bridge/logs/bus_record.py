@@ -8,10 +8,10 @@ import threading
 import time
 from pathlib import Path
 
-from .logs import WIRE_TOPICS, SessionLog
-from .messages import WireError
-from .recorder import Recorder
-from .transport import TransportConfig, open_session
+from bridge.logs.session import WIRE_TOPICS, SessionLog
+from bridge.logs.writer import Recorder
+from bridge.net.transport import TransportConfig, open_session
+from bridge.wire.messages import WireError
 
 
 def record(pair: str, out: Path, tc: TransportConfig, stop: threading.Event,

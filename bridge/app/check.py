@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import time
 
-from .interfaces import DeviceError
-from .registry import DRIVERS, _construct, driver_config, make_robot_and_sensor
+from bridge.app.registry import DRIVERS, _construct, driver_config, make_robot_and_sensor
+from devices.interfaces import DeviceError
 
 
 def _fmt(v) -> str:
@@ -42,7 +42,7 @@ def check(doc: dict) -> list[tuple[str, str, bool, str]]:
     results = []
     cfgs = {k: driver_config(k, doc[k]) for k in kinds}
     if {"robot", "sensor"} & set(kinds):
-        from .registry import DriverConfig
+        from bridge.app.registry import DriverConfig
 
         robot = cfgs.get("robot", DriverConfig())
         sensor = cfgs.get("sensor", DriverConfig())
@@ -60,7 +60,7 @@ def check(doc: dict) -> list[tuple[str, str, bool, str]]:
         dc = cfgs[kind]
         if dc.driver == "sim":
             if kind == "device":
-                from .registry import make_haptic
+                from bridge.app.registry import make_haptic
 
                 dev = make_haptic(dc, task=sim.get("task", "press"))
                 with dev:

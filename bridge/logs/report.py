@@ -10,8 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .control.metrics import compute_metrics
-from .logs import WIRE_TOPICS, iter_ticks, read_log
+from bridge.control.metrics import compute_metrics
+from bridge.logs.reader import iter_ticks, read_log
+from bridge.logs.session import WIRE_TOPICS
 
 
 def _series(path: str | Path) -> tuple[dict, dict, dict]:

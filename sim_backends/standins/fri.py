@@ -37,8 +37,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridge.units import SLAVE_LAG_S
-from devices.fri_proto import (
+from bridge.wire.units import SLAVE_LAG_S
+from devices.fri.kinematics import HOME, IiwaKinematics, get_model
+from devices.fri.protocol import (
     MAX_DATAGRAM,
     MONITORING_MESSAGE_ID,
     ClientCommandMode,
@@ -51,7 +52,6 @@ from devices.fri_proto import (
     encode_monitoring,
 )
 from devices.interfaces import Vec3
-from devices.kinematics import HOME, IiwaKinematics, get_model
 
 SEND_PERIODS_MS = (1, 2, 5, 10)
 LOOPBACK = "127.0.0.1"

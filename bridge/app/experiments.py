@@ -13,9 +13,9 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from .control.params import Scheme
-from .sim import SimConfig, simulate
-from .sim.output import plot_run, write_csv
+from bridge.control.params import Scheme
+from bridge.sim import SimConfig, simulate
+from bridge.sim.output import plot_run, write_csv
 
 CONTACT_DELAYS_MS = (0.0, 50.0, 250.0)
 

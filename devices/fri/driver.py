@@ -52,7 +52,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .fri_proto import (
+from devices.fri.kinematics import IiwaKinematics, get_model
+from devices.fri.protocol import (
     COMMAND_MESSAGE_ID,
     MAX_DATAGRAM,
     ClientCommandMode,
@@ -65,8 +66,7 @@ from .fri_proto import (
     decode_monitoring,
     encode_command,
 )
-from .interfaces import DeviceError, Robot, Vec3
-from .kinematics import IiwaKinematics, get_model
+from devices.interfaces import DeviceError, Robot, Vec3
 
 DEFAULT_PORT = 30200
 _ANSWERING = (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY,

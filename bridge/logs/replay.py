@@ -19,10 +19,11 @@ import re
 import time
 from pathlib import Path
 
-from .control.master import MasterController
-from .control.params import ControlParams
-from .control.slave import SlaveController
-from .logs import KEY_SUFFIX, WIRE_TOPICS, LogMessage, iter_ticks, read_log
+from bridge.control.master import MasterController
+from bridge.control.params import ControlParams
+from bridge.control.slave import SlaveController
+from bridge.logs.reader import LogMessage, iter_ticks, read_log
+from bridge.logs.session import KEY_SUFFIX, WIRE_TOPICS
 
 
 def select(msgs: list[LogMessage], topics: list[str] | None = None, start_s: float = 0.0,
@@ -48,7 +49,7 @@ def select(msgs: list[LogMessage], topics: list[str] | None = None, start_s: flo
 def republish(session, msgs: list[LogMessage], pair: str, rate: float = 1.0,
               loop: bool = False, stop=None, on_put=None) -> int:
     """Put each message on Zenoh at its recorded time / rate. Returns messages sent."""
-    from .transport import control_publisher
+    from bridge.net.transport import control_publisher
 
     if rate <= 0:
         raise ValueError(f"--rate must be > 0, got {rate}")

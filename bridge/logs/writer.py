@@ -25,7 +25,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from . import __version__
+from bridge import __version__
 
 log = logging.getLogger("ammt.recorder")
 

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from .environments import make_environment
-from .fri_sim import SimKukaController
-from .netft_sim import SimNetFT
-from .operator import TASKS
+from sim_backends.environments import make_environment
+from sim_backends.operator import TASKS
+from sim_backends.standins.fri import SimKukaController
+from sim_backends.standins.netft import SimNetFT
 
 Vec3 = tuple[float, float, float]
 

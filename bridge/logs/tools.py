@@ -8,8 +8,9 @@ from pathlib import Path
 
 import msgpack
 
-from .logs import TICKS, WIRE_TOPICS, read_log, tick_schema
-from .recorder import ChannelSpec, Recorder
+from bridge.logs.reader import read_log
+from bridge.logs.session import TICKS, WIRE_TOPICS, tick_schema
+from bridge.logs.writer import ChannelSpec, Recorder
 
 
 def info(path: str | Path) -> dict:

@@ -13,11 +13,11 @@ import importlib
 import inspect
 from dataclasses import dataclass, field
 
-from .interfaces import DeviceError, ForceSensor, HapticDevice, Robot
+from devices.interfaces import DeviceError, ForceSensor, HapticDevice, Robot
 
 DRIVERS: dict[str, dict[str, tuple[str, str] | None]] = {
     "device": {"sim": None, "forcedimension": ("devices.forcedimension", "ForceDimensionDevice")},
-    "robot": {"sim": None, "fri": ("devices.fri", "FRIRobot")},
+    "robot": {"sim": None, "fri": ("devices.fri.driver", "FRIRobot")},
     "sensor": {"sim": None, "netft": ("devices.netft", "NetFTSensor")},
 }
 

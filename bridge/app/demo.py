@@ -53,7 +53,7 @@ def _last_line(path: Path) -> str:
 
 
 def _wants_standins(slave_config: str) -> bool:
-    from .config import load_toml
+    from bridge.wire.config import load_toml
 
     st = load_toml(slave_config).get("standins", {})
     return bool(st.get("fri") or st.get("netft"))

@@ -28,9 +28,9 @@ from typing import Generic, TypeVar
 import numpy as np
 import zenoh
 
-from .clock import Clock, WallClock
-from .link import LinkSettings, LinkShim
-from .messages import WireError, newer
+from bridge.wire.clock import Clock, WallClock
+from bridge.wire.link import LinkSettings, LinkShim
+from bridge.wire.messages import WireError, newer
 
 log = logging.getLogger("ammt.transport")
 T = TypeVar("T")
