@@ -8,9 +8,13 @@ floats (m, m/s, N).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
 from types import TracebackType
+from typing import Any, TypeVar
 
 Vec3 = tuple[float, float, float]
+
+_D = TypeVar("_D", bound="_Device")
 
 
 class DeviceError(RuntimeError):
@@ -29,7 +33,7 @@ class _Device(ABC):
         """Called once per control period before reading: drivers that need servicing
         (simulated physics, protocol I/O) do it here. Default: nothing."""
 
-    def __enter__(self):
+    def __enter__(self: _D) -> _D:
         self.open()
         return self
 
@@ -88,3 +92,12 @@ class ForceSensor(_Device):
     @abstractmethod
     def bias(self) -> None:
         """Tare: the current reading becomes zero (no contact may be present)."""
+
+
+@dataclass
+class DriverConfig:
+    """A `[device]`, `[robot]` or `[sensor]` table: the driver's name and its options (every
+    other key of the table). `bridge.app.registry` knows the drivers and checks the options."""
+
+    driver: str = "sim"
+    options: dict[str, Any] = field(default_factory=dict)

@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-GOLDENS = ROOT / "tests" / "goldens"
+GOLDENS = ROOT / "tests" / "sim" / "goldens"
 SCHEMES = ("adaptive", "mmt", "mmt-fmu", "direct")
 TASKS = ("press", "slide")
 ENVS = ("linear", "quadratic", "hunt-crossley", "silicone")

@@ -8,6 +8,8 @@ run unchanged on simulated and real hardware.
   (`sim_backends.operator`) who does the configured task; `show(f_e)` is the force display.
 - `SimRobotDriver` + `SimSensorDriver`: the iiwa-style robot and a force sensor measuring the
   simulated environment at the robot's tool; built together by `make_sim_slave`.
+
+Each is a driver like any vendor's: `bridge.app.registry` names the factories below.
 """
 
 from __future__ import annotations
@@ -16,10 +18,11 @@ import dataclasses
 
 import numpy as np
 
+from bridge.control.tasks import Phase, make_task
 from devices.interfaces import ForceSensor, HapticDevice, Robot, Vec3
 from sim_backends.environments import Environment, make_environment
 from sim_backends.haptic import SimHapticDevice
-from sim_backends.operator import TASKS, Phase, SimOperator, Subject
+from sim_backends.operator import SimOperator, Subject
 from sim_backends.robot import SimRobot
 from sim_backends.sensor import SimForceSensor
 
@@ -35,9 +38,7 @@ def draw_subject(seed: int, overrides: dict | None = None) -> Subject:
 
 class SimHapticStation(HapticDevice):
     def __init__(self, task: str = "press", subject: Subject | None = None) -> None:
-        if task not in TASKS:
-            raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
-        self.task = TASKS[task]()
+        self.task = make_task(task)
         self.subject = subject or Subject()
         self.device = SimHapticDevice(p0=self.task.start)
         self.operator = SimOperator(self.subject, self.task, plan_dt=1e-3)
@@ -166,10 +167,33 @@ def make_sim_slave(env: str = "quadratic", task: str = "press", seed: int = 0,
                    env_params: dict | None = None) -> tuple[SimRobotDriver, SimSensorDriver]:
     """The simulated robot and sensor over one simulated object, starting where the task
     starts (the master's handle and the robot's tool begin at the same point)."""
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
-    t = TASKS[task]()
+    t = make_task(task)
     e = make_environment(env, extent=t.extent, **(env_params or {}))
     world = SimWorld(e, t.start, np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[1]))
     world.sensor.measure(0, (0.0, 0.0, 0.0))
     return SimRobotDriver(world), SimSensorDriver(world)
+
+
+# Factories for the driver registry (`bridge.app.registry`). The registry passes the
+# simulation context (task, env, seed, subject) and, to a sensor, the robot it is mounted
+# on, to any factory whose signature names them, simulated or not.
+
+def sim_haptic(task: str = "press", seed: int = 0,
+               subject: dict | None = None) -> SimHapticStation:
+    """`[device] driver = "sim"`: the simulated device held by the seed's virtual subject
+    (`subject`: fields set on top of the drawn subject)."""
+    return SimHapticStation(task, draw_subject(seed, subject))
+
+
+def sim_robot(task: str = "press", env: str = "quadratic", seed: int = 0) -> SimRobotDriver:
+    """`[robot] driver = "sim"`: the iiwa-style robot over the simulated object."""
+    return make_sim_slave(env=env, task=task, seed=seed)[0]
+
+
+def sim_sensor(robot: Robot) -> SimSensorDriver:
+    """`[sensor] driver = "sim"`: the F/T sensor on the simulated robot's tool."""
+    if not isinstance(robot, SimRobotDriver):
+        raise ValueError("the simulated sensor measures the simulated robot's contact: use "
+                         "driver = \"sim\" for both [robot] and [sensor], or real drivers for "
+                         "both (the FRI and Net F/T stand-ins: configs/slave-sim-fri.toml)")
+    return SimSensorDriver(robot.world)

@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from enum import IntEnum
 
 import numpy as np
 
-from bridge.wire.units import BOX_WIDTH, F_TARGET, MM, NS_PER_S
+from bridge.control.tasks import Phase, Task
+from bridge.wire.units import MM, NS_PER_S
 
 Vec3 = tuple[float, float, float]
 
@@ -62,43 +62,6 @@ class Subject:
             values[f.name] = mean if f.name == "hold_s" else float(
                 mean * rng.uniform(1.0 - spread, 1.0 + spread))
         return cls(**values)
-
-
-class Phase(IntEnum):
-    APPROACH = 0
-    PRESS = 1
-    HOLD = 2
-    SLIDE = 3
-    RELEASE = 4
-    DONE = 5
-
-
-class Task:
-    """Where the task starts and what it asks (normal +z, slide along +x)."""
-
-    name = "task"
-    start: Vec3 = (0.0, 0.0, 10 * MM)
-    f_target = F_TARGET
-    slide_to: float | None = None
-    extent: tuple[float, float] | None = None
-
-
-class PressTask(Task):
-    """Sec. V: press the object to 4 N and hold at least 4 s (held 5 s), then let go."""
-
-    name = "press"
-
-
-class SlideTask(Task):
-    """Sec. VI-A: press at the left edge of a 200 mm box, slide to the right edge at 4 N."""
-
-    name = "slide"
-    extent = (-BOX_WIDTH / 2, BOX_WIDTH / 2)
-    start = (-BOX_WIDTH / 2 + 5 * MM, 0.0, 10 * MM)
-    slide_to = BOX_WIDTH / 2 - 5 * MM
-
-
-TASKS: dict[str, type[Task]] = {"press": PressTask, "slide": SlideTask}
 
 
 class SimOperator:

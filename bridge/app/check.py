@@ -4,9 +4,18 @@ one line, what is wrong."""
 from __future__ import annotations
 
 import time
+from contextlib import ExitStack
 
-from bridge.app.registry import DRIVERS, _construct, driver_config, make_robot_and_sensor
-from devices.interfaces import DeviceError
+from bridge.app.registry import (
+    DRIVERS,
+    SimContext,
+    driver_config,
+    make_haptic,
+    make_robot,
+    make_sensor,
+    spec,
+)
+from devices.interfaces import DeviceError, DriverConfig
 
 
 def _fmt(v) -> str:
@@ -34,45 +43,47 @@ def describe(kind: str, name: str, dev) -> str:
 
 
 def check(doc: dict) -> list[tuple[str, str, bool, str]]:
-    """(table, driver, ok, message) for every device table in a config document."""
+    """(table, driver, ok, message) for every device table in a config document. A sensor is
+    checked on the config's robot (opened first), as the slave mounts it."""
     kinds = [k for k in DRIVERS if k in doc]
     if not kinds:
         raise ValueError("the config has no [device], [robot] or [sensor] table")
     sim = doc.get("sim", {})
-    results = []
+    ctx = SimContext(task=sim.get("task", "press"), env=sim.get("env", "quadratic"),
+                     seed=sim.get("seed", 0))
     cfgs = {k: driver_config(k, doc[k]) for k in kinds}
-    if {"robot", "sensor"} & set(kinds):
-        from bridge.app.registry import DriverConfig
+    results: list[tuple[str, str, bool, str]] = []
 
-        robot = cfgs.get("robot", DriverConfig())
-        sensor = cfgs.get("sensor", DriverConfig())
-        if robot.driver == "sim" and sensor.driver == "sim":
-            try:
-                r, s = make_robot_and_sensor(robot, sensor, env=sim.get("env", "quadratic"),
-                                             task=sim.get("task", "press"))
-                with r, s:
-                    results.append(("robot", "sim", True, describe("robot", "sim", r)))
-                    results.append(("sensor", "sim", True, describe("sensor", "sim", s)))
-            except DeviceError as e:
-                results.append(("robot", "sim", False, str(e)))
-            kinds = [k for k in kinds if k not in ("robot", "sensor")]
-    for kind in kinds:
-        dc = cfgs[kind]
-        if dc.driver == "sim":
-            if kind == "device":
-                from bridge.app.registry import make_haptic
+    def failed(kind: str, dc: DriverConfig, e: Exception) -> None:
+        results.append((kind, dc.driver, False, str(e).splitlines()[0]))
 
-                dev = make_haptic(dc, task=sim.get("task", "press"))
-                with dev:
-                    results.append((kind, "sim", True, describe(kind, "sim", dev)))
-            else:
-                results.append((kind, "sim", False, "a simulated robot and sensor go together: "
-                                "set driver = \"sim\" in both [robot] and [sensor]"))
-            continue
+    if "device" in cfgs:
+        dc = cfgs["device"]
         try:
-            dev = _construct(kind, dc)
-            with dev:
-                results.append((kind, dc.driver, True, describe(kind, dc.driver, dev)))
+            with make_haptic(dc, ctx) as dev:
+                results.append(("device", dc.driver, True, describe("device", dc.driver, dev)))
         except DeviceError as e:
-            results.append((kind, dc.driver, False, str(e).splitlines()[0]))
+            failed("device", dc, e)
+    rdc, sdc = cfgs.get("robot"), cfgs.get("sensor")
+    if rdc is not None and sdc is not None and \
+            spec("robot", rdc.driver).simulated != spec("sensor", sdc.driver).simulated:
+        failed("sensor", sdc, DeviceError(
+            "a simulated robot and sensor go together: set driver = \"sim\" in both [robot] "
+            "and [sensor], or real drivers in both"))
+        sdc = None
+    with ExitStack() as stack:
+        robot = None
+        if rdc is not None:
+            try:
+                robot = stack.enter_context(make_robot(rdc, ctx))
+                results.append(("robot", rdc.driver, True, describe("robot", rdc.driver, robot)))
+            except DeviceError as e:
+                failed("robot", rdc, e)
+        if sdc is not None:
+            try:
+                sensor = stack.enter_context(make_sensor(sdc, robot, ctx))  # type: ignore[arg-type]
+                results.append(("sensor", sdc.driver, True,
+                                describe("sensor", sdc.driver, sensor)))
+            except DeviceError as e:
+                failed("sensor", sdc, e)
     return results

@@ -10,11 +10,12 @@ from pathlib import Path
 
 from bridge import __version__
 from bridge.control.params import ControlParams, Scheme
+from bridge.control.tasks import TASKS
 from bridge.sim import SimConfig, simulate
 from bridge.sim.output import plot_run, write_csv, write_summary
 from bridge.wire.config import ConfigError, build, load_toml
 from sim_backends.environments import ENVIRONMENTS
-from sim_backends.operator import TASKS, Subject
+from sim_backends.operator import Subject
 
 
 def _default_out(kind: str) -> Path:
@@ -139,14 +140,15 @@ def _service_overrides(args: argparse.Namespace, role: str) -> dict[str, dict]:
 
 
 def cmd_service(args: argparse.Namespace) -> int:
+    from bridge.app import registry
     from bridge.net.transport import TransportError
     from bridge.services.common import setup_logging, stop_on_signals, write_json
-    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig, load_service_config
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
     from devices.interfaces import DeviceError
 
     role = args.command
     kind = MasterServiceConfig if role == "master" else SlaveServiceConfig
-    cfg = load_service_config(kind, args.config, _service_overrides(args, role))
+    cfg = registry.load_config(kind, args.config, _service_overrides(args, role))
     log = setup_logging(role, args.verbose)
     stop = stop_on_signals()
     out = Path(args.out) if args.out else None
@@ -157,7 +159,12 @@ def cmd_service(args: argparse.Namespace) -> int:
     from bridge.services.common import default_log_path
 
     log_path = None if args.no_log else Path(args.log) if args.log else default_log_path(role)
-    service = Service(cfg, out, log_path)
+    ctx = registry.sim_context(cfg)
+    if role == "master":
+        service = Service(cfg, lambda: registry.make_haptic(cfg.device, ctx), out, log_path)
+    else:
+        service = Service(cfg, lambda: registry.make_robot_and_sensor(cfg.robot, cfg.sensor, ctx),
+                          out, log_path)
     if log_path is not None:
         log.info("recording to %s", log_path)
     try:
@@ -387,13 +394,14 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_standins(args: argparse.Namespace) -> int:
+    from bridge.app.registry import load_config
     from bridge.services.common import setup_logging, stop_on_signals
-    from bridge.services.config import SlaveServiceConfig, load_service_config
+    from bridge.services.config import SlaveServiceConfig
     from sim_backends.standins.runner import SlaveStandins
 
     overrides = {"sim": {k: getattr(args, k) for k in ("env", "task", "seed")
                          if getattr(args, k) is not None}}
-    cfg = load_service_config(SlaveServiceConfig, args.config, overrides)
+    cfg = load_config(SlaveServiceConfig, args.config, overrides)
     log = setup_logging("standins")
     ro, so, st = cfg.robot.options, cfg.sensor.options, cfg.standins
     if cfg.robot.driver != "fri" or cfg.sensor.driver != "netft":

@@ -1,63 +1,103 @@
-"""Config-selected drivers. A `[device]`, `[robot]` or `[sensor]` table names its driver
-(`driver = "sim"`) and passes every other key to the driver's constructor; the services
-never import a vendor library, they ask here.
+"""The driver registry: the one place that knows every concrete driver.
 
-  haptic: sim (simulated device + virtual operator), forcedimension
+A `[device]`, `[robot]` or `[sensor]` table names its driver (`driver = "sim"`) and passes
+every other key to the driver's factory; the services never import a driver, the app builds
+the devices here and hands them over.
+
+  device: sim (simulated device + virtual operator), forcedimension (Force Dimension, SDK 3.16+)
   robot:  sim (iiwa-style Cartesian robot), fri (KUKA LBR iiwa over FRI 1.15)
   sensor: sim (F/T on the simulated robot's contact), netft (ATI Net F/T over RDT)
+
+Simulated drivers are registered like the vendors' ones. A factory may also take context
+that no config table holds, by naming it in its signature: the simulation context (`task`,
+`env`, `seed` from `[sim]`, `subject` from `[subject]`) and, for a sensor, the `robot` it is
+mounted on. Those names are not options a user can set.
 """
 
 from __future__ import annotations
 
 import importlib
 import inspect
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
-from devices.interfaces import DeviceError, ForceSensor, HapticDevice, Robot
+from devices.interfaces import DeviceError, DriverConfig, ForceSensor, HapticDevice, Robot
 
-DRIVERS: dict[str, dict[str, tuple[str, str] | None]] = {
-    "device": {"sim": None, "forcedimension": ("devices.forcedimension", "ForceDimensionDevice")},
-    "robot": {"sim": None, "fri": ("devices.fri.driver", "FRIRobot")},
-    "sensor": {"sim": None, "netft": ("devices.netft", "NetFTSensor")},
+
+@dataclass(frozen=True)
+class DriverSpec:
+    target: str
+    """"module:attribute" of the factory (a class or a function)."""
+    simulated: bool = False
+    """Simulated robots and sensors go together (a simulated sensor measures the simulated
+    robot's contact); a real one and a simulated one do not."""
+
+    def factory(self) -> Callable[..., Any]:
+        module, attr = self.target.split(":")
+        obj: Any = importlib.import_module(module)
+        for part in attr.split("."):
+            obj = getattr(obj, part)
+        return obj
+
+
+DRIVERS: dict[str, dict[str, DriverSpec]] = {
+    "device": {
+        "sim": DriverSpec("sim_backends.drivers:sim_haptic", simulated=True),
+        "forcedimension": DriverSpec("devices.forcedimension:ForceDimensionDevice"),
+    },
+    "robot": {
+        "sim": DriverSpec("sim_backends.drivers:sim_robot", simulated=True),
+        "fri": DriverSpec("devices.fri.driver:FRIRobot"),
+    },
+    "sensor": {
+        "sim": DriverSpec("sim_backends.drivers:sim_sensor", simulated=True),
+        "netft": DriverSpec("devices.netft:NetFTSensor"),
+    },
 }
+KINDS = tuple(DRIVERS)
+CONTEXT = ("task", "env", "seed", "subject", "robot")
+"""Factory parameters filled by the registry, never by a config table."""
 
 
 @dataclass
-class DriverConfig:
-    driver: str = "sim"
-    options: dict = field(default_factory=dict)
-    """The driver's constructor arguments (every key of the table but `driver`)."""
+class SimContext:
+    """What simulated drivers are built from: `[sim]` and `[subject]`."""
+
+    task: str = "press"
+    env: str = "quadratic"
+    seed: int = 0
+    subject: dict[str, Any] | None = None
 
 
-def driver_class(kind: str, name: str) -> type | None:
+def spec(kind: str, name: str) -> DriverSpec:
     table = DRIVERS[kind]
     if name not in table:
         raise ValueError(f"[{kind}] driver = {name!r} is unknown; available: "
                          f"{', '.join(table)}")
-    spec = table[name]
-    if spec is None:
-        return None
-    module, cls = spec
-    return getattr(importlib.import_module(module), cls)
+    return table[name]
 
 
-def driver_config(kind: str, table: dict) -> DriverConfig:
+def _parameters(fn: Callable[..., Any]) -> list[str]:
+    target = fn.__init__ if inspect.isclass(fn) else fn  # type: ignore[misc]
+    return [p for p in inspect.signature(target).parameters if p != "self"]
+
+
+def driver_config(kind: str, table: dict[str, Any]) -> DriverConfig:
     """Validate a `[device]`/`[robot]`/`[sensor]` table: a known driver and only options its
-    constructor takes."""
+    factory takes."""
     table = dict(table)
     name = table.pop("driver", "sim")
     if not isinstance(name, str):
         raise ValueError(f"[{kind}] driver must be a string, got {name!r}")
-    cls = driver_class(kind, name)
-    if cls is None:
-        if table:
-            raise ValueError(f"[{kind}] driver = \"sim\" takes no options (got "
-                             f"{', '.join(sorted(table))}); the simulation is set in [sim]")
-        return DriverConfig(name, {})
-    params = inspect.signature(cls.__init__).parameters
-    allowed = [p for p in params if p != "self"]
+    allowed = [p for p in _parameters(spec(kind, name).factory()) if p not in CONTEXT]
     for key, value in table.items():
         if key not in allowed:
+            if not allowed:
+                raise ValueError(f"[{kind}] driver = {name!r} takes no options (got "
+                                 f"{', '.join(sorted(table))})"
+                                 + ("; the simulation is set in [sim]" if name == "sim"
+                                    else ""))
             raise ValueError(f"[{kind}] {key!r} is not an option of driver {name!r}; allowed: "
                              f"{', '.join(allowed)}")
         if isinstance(value, list):
@@ -65,37 +105,60 @@ def driver_config(kind: str, table: dict) -> DriverConfig:
     return DriverConfig(name, table)
 
 
-def _construct(kind: str, dc: DriverConfig):
-    cls = driver_class(kind, dc.driver)
+def _build(kind: str, dc: DriverConfig, ctx: SimContext, robot: Robot | None = None) -> Any:
+    fn = spec(kind, dc.driver).factory()
+    context = {"task": ctx.task, "env": ctx.env, "seed": ctx.seed,
+               "subject": ctx.subject or None, "robot": robot}
+    kwargs = {k: v for k, v in context.items() if k in _parameters(fn)}
     try:
-        return cls(**dc.options)
+        return fn(**kwargs, **dc.options)
     except (TypeError, ValueError) as e:
         raise DeviceError(f"[{kind}] {dc.driver}: {e}") from None
 
 
-def make_haptic(dc: DriverConfig, task: str = "press", seed: int = 0,
-                subject_overrides: dict | None = None) -> HapticDevice:
-    if dc.driver == "sim":
-        from sim_backends.drivers import SimHapticStation, draw_subject
-
-        try:
-            return SimHapticStation(task, draw_subject(seed, subject_overrides))
-        except ValueError as e:
-            raise DeviceError(str(e)) from None
-    return _construct("device", dc)
+def make_haptic(dc: DriverConfig, ctx: SimContext | None = None) -> HapticDevice:
+    dev: HapticDevice = _build("device", dc, ctx or SimContext())
+    return dev
 
 
-def make_robot_and_sensor(robot: DriverConfig, sensor: DriverConfig, env: str = "quadratic",
-                          task: str = "press", seed: int = 0) -> tuple[Robot, ForceSensor]:
-    if (robot.driver == "sim") != (sensor.driver == "sim"):
+def make_robot(dc: DriverConfig, ctx: SimContext | None = None) -> Robot:
+    robot: Robot = _build("robot", dc, ctx or SimContext())
+    return robot
+
+
+def make_sensor(dc: DriverConfig, robot: Robot, ctx: SimContext | None = None) -> ForceSensor:
+    sensor: ForceSensor = _build("sensor", dc, ctx or SimContext(), robot=robot)
+    return sensor
+
+
+def make_robot_and_sensor(robot: DriverConfig, sensor: DriverConfig,
+                          ctx: SimContext | None = None) -> tuple[Robot, ForceSensor]:
+    if spec("robot", robot.driver).simulated != spec("sensor", sensor.driver).simulated:
         raise DeviceError("the simulated sensor measures the simulated robot's contact: use "
                           "driver = \"sim\" for both [robot] and [sensor], or real drivers for "
                           "both (the FRI and Net F/T stand-ins: configs/slave-sim-fri.toml)")
-    if robot.driver == "sim":
-        from sim_backends.drivers import make_sim_slave
+    r = make_robot(robot, ctx)
+    return r, make_sensor(sensor, r, ctx)
 
-        try:
-            return make_sim_slave(env=env, task=task, seed=seed)
-        except ValueError as e:
-            raise DeviceError(str(e)) from None
-    return _construct("robot", robot), _construct("sensor", sensor)
+
+def check_subject(table: dict[str, Any], where: str) -> None:
+    """`[subject]`: names, types and values of the virtual subject's fields."""
+    from bridge.wire.config import build
+    from sim_backends.operator import Subject
+
+    build(Subject, table, where)
+
+
+def load_config(kind: type, path: str | None, overrides: dict[str, dict] | None = None) -> Any:
+    """A master or slave service config with its driver tables and `[subject]` checked
+    against the registry (`bridge.services.config.load_service_config`)."""
+    from bridge.services.config import load_service_config
+
+    return load_service_config(kind, path, overrides, driver_config=driver_config,
+                               check_subject=check_subject)
+
+
+def sim_context(cfg: Any) -> SimContext:
+    """The simulation context of a service config (`[sim]`, and `[subject]` on a master)."""
+    return SimContext(task=cfg.sim.task, env=cfg.sim.env, seed=cfg.sim.seed,
+                      subject=getattr(cfg, "subject", None) or None)

@@ -7,15 +7,16 @@ Every key has a default, so an empty file (or none) is a valid one-machine confi
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bridge.app.registry import DriverConfig, driver_config
 from bridge.control.params import ControlParams
 from bridge.control.watchdog import ArrivalWatchdog
 from bridge.net.transport import TransportConfig
 from bridge.wire.config import ConfigError, build, load_toml
 from bridge.wire.link import LinkSettings
+from devices.interfaces import DriverConfig
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -131,9 +132,27 @@ TABLES = {
 }
 
 
+def structural_driver_config(kind: str, table: dict) -> DriverConfig:
+    """A driver table as a `DriverConfig`, checking only its shape (the app checks the driver
+    and its options against the registry: `bridge.app.registry.driver_config`)."""
+    table = dict(table)
+    name = table.pop("driver", "sim")
+    if not isinstance(name, str):
+        raise ValueError(f"[{kind}] driver must be a string, got {name!r}")
+    return DriverConfig(name, {k: tuple(v) if isinstance(v, list) else v
+                               for k, v in table.items()})
+
+
 def load_service_config(kind: type, path: str | Path | None,
-                        overrides: dict[str, dict] | None = None):
-    """Load a master or slave config: file tables, then `overrides` ({table: {key: v}})."""
+                        overrides: dict[str, dict] | None = None,
+                        driver_config: Callable[[str, dict], DriverConfig] | None = None,
+                        check_subject: Callable[[dict, str], object] | None = None):
+    """Load a master or slave config: file tables, then `overrides` ({table: {key: v}}).
+
+    `driver_config` validates a `[device]`/`[robot]`/`[sensor]` table (default: its shape
+    only); `check_subject(table, where)` validates `[subject]` (default: not checked). The
+    app passes the registry's checks (`bridge.app.registry.load_config`)."""
+    driver_config = driver_config or structural_driver_config
     doc = load_toml(path) if path else {}
     where = str(path) if path else "defaults"
     allowed = [f for f in kind.__dataclass_fields__]
@@ -147,10 +166,8 @@ def load_service_config(kind: type, path: str | Path | None,
         table = dict(doc.get(name, {}))
         table.update((overrides or {}).get(name, {}))
         if name == "subject":
-            if table:
-                from sim_backends.operator import Subject
-
-                build(Subject, table, f"{where} [subject]")
+            if table and check_subject is not None:
+                check_subject(table, f"{where} [subject]")
             values[name] = table
             continue
         if name == "standins":

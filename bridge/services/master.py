@@ -10,20 +10,21 @@ from __future__ import annotations
 import logging
 import math
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from bridge.app.registry import make_haptic
 from bridge.control.master import MasterController
 from bridge.control.metrics import EnergyMeter, compute_metrics
 from bridge.control.params import along
+from bridge.control.tasks import NO_PHASE, TASKS, ForceDisplay, TaskProgress
 from bridge.net.transport import TransportError
 from bridge.services.common import Endpoint, ServiceBase
 from bridge.services.config import MasterServiceConfig
 from bridge.wire.messages import SlaveToMaster
 from bridge.wire.units import F_TARGET
-from sim_backends.operator import TASKS
+from devices.interfaces import HapticDevice
 
 log = logging.getLogger("ammt.master")
 
@@ -35,8 +36,11 @@ class MasterService(ServiceBase):
     role = "master"
     rx_topic = "/s2m/state"
 
-    def __init__(self, cfg: MasterServiceConfig, out: Path | None = None,
-                 log_path: Path | None = None) -> None:
+    def __init__(self, cfg: MasterServiceConfig, make_device: Callable[[], HapticDevice],
+                 out: Path | None = None, log_path: Path | None = None) -> None:
+        """`make_device` builds the (unopened) haptic device; the app's registry knows which
+        (`bridge.app.registry.make_haptic`)."""
+        self.make_device = make_device
         super().__init__(cfg, out, log_path, cfg.master.rate_hz, MasterController,
                          SlaveToMaster, spin_us=cfg.master.spin_us)
         self.s2m_log: list[tuple[int, int, float, float, int]] = []
@@ -61,8 +65,7 @@ class MasterService(ServiceBase):
 
     def _run(self, stop: threading.Event) -> dict:
         cfg = self.cfg
-        device = make_haptic(cfg.device, task=cfg.sim.task, seed=cfg.sim.seed,
-                             subject_overrides=cfg.subject or None)
+        device = self.make_device()
         try:
             # the device first: a missing device is reported at once, not after the wait
             # for the slave; its forces stay off until the loop runs
@@ -96,7 +99,8 @@ class MasterService(ServiceBase):
         ctrl, wd, inbox, loop = self.ctrl, self.wd, self.inbox, self.loop
         m2s_every = max(1, int(round(cfg.master.rate_hz / cfg.master.m2s_rate_hz)))
         rec_every = max(1, int(round(cfg.master.rate_hz / cfg.master.record_rate_hz)))
-        show = getattr(device, "show", None)
+        show = device.show if isinstance(device, ForceDisplay) else None
+        progress = device if isinstance(device, TaskProgress) else None
         slog = self.slog
         if slog is not None:
             slog.rec.metadata("link", ep.pump.settings.as_dict())
@@ -150,24 +154,23 @@ class MasterService(ServiceBase):
             if t_prev is not None:
                 e_m = energy.step(ctrl.f_m * scale, ctrl.v_n, (now - t_prev) * 1e-9)
             t_prev = now
+            phase, window = ((int(progress.phase), bool(progress.in_task_window))
+                             if progress is not None else (NO_PHASE, False))
             if slog is not None:
                 m = ctrl.model
                 slog.tick("/master/tick", now, (
                     now, p_m, v_m, msg.seq if msg else -1, msg.boot if msg else -1, scale,
                     ctrl.f_m, ctrl.f_md, math.nan if ctrl.jump is None else ctrl.jump,
-                    int(ctrl.mode), int(getattr(device, "phase", -1)),
-                    bool(getattr(device, "in_task_window", False)), m.k, m.x_ref, e_m))
+                    int(ctrl.mode), phase, window, m.k, m.x_ref, e_m))
             if i % rec_every == 0:
                 m = ctrl.model
                 self.rows.append((
                     now, ctrl.x_m, ctrl.f_m * scale, ctrl.f_md, m.k, m.x_ref, e_m,
-                    int(ctrl.mode), int(getattr(device, "phase", -1)),
-                    bool(getattr(device, "in_task_window", False)), scale, f_e, x_s,
-                    slave_mode))
+                    int(ctrl.mode), phase, window, scale, f_e, x_s, slave_mode))
             i += 1
             if dur_ns and now - t0 >= dur_ns:
                 break
-            if getattr(device, "done", False):
+            if progress is not None and progress.done:
                 self.task_done = True
                 t_done = t_done or now
                 if now - t_done > 500_000_000:

@@ -11,15 +11,16 @@ from __future__ import annotations
 import logging
 import math
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
-from bridge.app.registry import make_robot_and_sensor
 from bridge.control.params import along
 from bridge.control.slave import SlaveController
 from bridge.net.transport import control_publisher
 from bridge.services.common import Endpoint, ServiceBase
 from bridge.services.config import SlaveServiceConfig
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
+from devices.interfaces import ForceSensor, Robot
 
 log = logging.getLogger("ammt.slave")
 
@@ -30,8 +31,12 @@ class SlaveService(ServiceBase):
     role = "slave"
     rx_topic = "/m2s/state"
 
-    def __init__(self, cfg: SlaveServiceConfig, out: Path | None = None,
-                 log_path: Path | None = None) -> None:
+    def __init__(self, cfg: SlaveServiceConfig,
+                 make_devices: Callable[[], tuple[Robot, ForceSensor]],
+                 out: Path | None = None, log_path: Path | None = None) -> None:
+        """`make_devices` builds the (unopened) robot and the force sensor on it; the app's
+        registry knows which (`bridge.app.registry.make_robot_and_sensor`)."""
+        self.make_devices = make_devices
         super().__init__(cfg, out, log_path, cfg.slave.rate_hz, SlaveController,
                          MasterToSlave, spin_us=cfg.slave.spin_us)
         self.holding = False
@@ -46,8 +51,7 @@ class SlaveService(ServiceBase):
 
     def _run(self, stop: threading.Event) -> dict:
         cfg = self.cfg
-        robot, sensor = make_robot_and_sensor(cfg.robot, cfg.sensor, env=cfg.sim.env,
-                                              task=cfg.sim.task, seed=cfg.sim.seed)
+        robot, sensor = self.make_devices()
         ep = Endpoint(self.role, cfg.transport, f"ammt/{cfg.transport.pair}/s2m/state",
                       cfg.link, self.status, seed=cfg.sim.seed + 1)
         self.endpoint = ep

@@ -22,12 +22,13 @@ from bridge.control.master import MasterController
 from bridge.control.metrics import EnergyMeter, Metrics, compute_metrics
 from bridge.control.params import ControlParams, Scheme, along
 from bridge.control.slave import SlaveController
+from bridge.control.tasks import TASKS, Phase
 from bridge.wire.link import LinkSettings, LinkShim
 from bridge.wire.messages import newest
 from bridge.wire.units import MASTER_RATE_HZ, NS_PER_S, SLAVE_RATE_HZ
 from sim_backends.drivers import SimHapticStation, SimRobotDriver, SimSensorDriver, SimWorld
 from sim_backends.environments import Environment, make_environment
-from sim_backends.operator import TASKS, Phase, Subject
+from sim_backends.operator import Subject
 
 COLUMNS = (
     "t_s", "x_m", "x_s", "x_m_tan", "x_s_tan", "f_m", "f_md", "f_e", "f_e_true", "k_md",

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from bridge.control.tasks import TASKS
 from sim_backends.environments import make_environment
-from sim_backends.operator import TASKS
 from sim_backends.standins.fri import SimKukaController
 from sim_backends.standins.netft import SimNetFT
 
