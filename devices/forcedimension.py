@@ -91,7 +91,8 @@ def _load_sdk() -> tuple[ModuleType, ModuleType]:
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            from forcedimension_core import constants, dhd
+            # forcedimension-core ships neither stubs nor a py.typed marker
+            from forcedimension_core import constants, dhd  # type: ignore[import-untyped]
     except (ImportError, AttributeError, OSError) as e:
         for name in [m for m in sys.modules if m.split(".")[0] == "forcedimension_core"]:
             del sys.modules[name]
@@ -103,19 +104,26 @@ def _sdk_error(e: BaseException, stderr_text: str) -> DeviceError:
     """The one-line DeviceError for an exception importing forcedimension-core."""
     if isinstance(e, ModuleNotFoundError):
         if (e.name or "").split(".")[0] == "forcedimension_core":
-            return DeviceError("Force Dimension SDK not found: the forcedimension-core package "
-                               f"is not installed (Python < 3.13); {SDK_HINT}")
-        return DeviceError(f"Force Dimension SDK unusable: forcedimension-core needs a missing "
-                           f"module ({e}); {SDK_HINT}")
+            return DeviceError(
+                "Force Dimension SDK not found: the forcedimension-core package "
+                f"is not installed (Python < 3.13); {SDK_HINT}"
+            )
+        return DeviceError(
+            f"Force Dimension SDK unusable: forcedimension-core needs a missing "
+            f"module ({e}); {SDK_HINT}"
+        )
     if isinstance(e, ImportError):  # the bindings' own "problems loading libdrd"
         why = " ".join(stderr_text.split()) or "libdrd could not be loaded"
         where = f"$FDSDK/lib/release/lin-{platform.machine()}-gcc/libdrd.so.*"
-        return DeviceError(f"Force Dimension SDK not found ({why}); {SDK_HINT} "
-                           f"(the library is looked for in {where}, SDK >= 3.16)")
+        return DeviceError(
+            f"Force Dimension SDK not found ({why}); {SDK_HINT} "
+            f"(the library is looked for in {where}, SDK >= 3.16)"
+        )
     # AttributeError/OSError: a libdrd that lacks a function the bindings declare at import
     # (an SDK too old or too new for this forcedimension-core).
-    return DeviceError(f"Force Dimension SDK unusable: {' '.join(str(e).split())}; "
-                       f"{SDK_HINT} (SDK >= 3.16)")
+    return DeviceError(
+        f"Force Dimension SDK unusable: {' '.join(str(e).split())}; {SDK_HINT} (SDK >= 3.16)"
+    )
 
 
 class ForceDimensionDevice(HapticDevice):
@@ -135,10 +143,13 @@ class ForceDimensionDevice(HapticDevice):
     the device's controller runs its own loop, so there is nothing to service between them.
     """
 
-    def __init__(self, serial: int | None = None, force_limit_N: float | None = None,
-                 gravity_compensation: bool = True) -> None:
-        if force_limit_N is not None and not (math.isfinite(force_limit_N)
-                                              and force_limit_N > 0):
+    def __init__(
+        self,
+        serial: int | None = None,
+        force_limit_N: float | None = None,
+        gravity_compensation: bool = True,
+    ) -> None:
+        if force_limit_N is not None and not (math.isfinite(force_limit_N) and force_limit_N > 0):
             raise ValueError(f"force_limit_N must be a positive number, got {force_limit_N!r}")
         self.serial = serial
         self.force_limit_N = force_limit_N
@@ -187,8 +198,9 @@ class ForceDimensionDevice(HapticDevice):
             if code == self._errors.NO_DEVICE_FOUND:
                 if self.serial is None:
                     raise DeviceError("no Force Dimension device found")
-                raise DeviceError(f"no Force Dimension device found with serial {self.serial} "
-                                  f"({count} connected)")
+                raise DeviceError(
+                    f"no Force Dimension device found with serial {self.serial} ({count} connected)"
+                )
             raise DeviceError(f"Force Dimension open failed: {text}")
         self.device_id = dev_id
         try:
@@ -196,9 +208,14 @@ class ForceDimensionDevice(HapticDevice):
         except BaseException:
             self._release(raise_errors=False)
             raise
-        log.info("opened %s (serial %s, device %d), force limit %.1f N, gravity "
-                 "compensation %s", self.type_name, self.serial_number, dev_id,
-                 self.force_limit_N, "on" if self.gravity_compensation else "off")
+        log.info(
+            "opened %s (serial %s, device %d), force limit %.1f N, gravity compensation %s",
+            self.type_name,
+            self.serial_number,
+            dev_id,
+            self.force_limit_N,
+            "on" if self.gravity_compensation else "off",
+        )
 
     def _configure(self, dhd: ModuleType, dev_id: int) -> None:
         # Forces off first: whatever state the device came up in, nothing is applied until
@@ -219,8 +236,12 @@ class ForceDimensionDevice(HapticDevice):
             raise DeviceError(f"Force Dimension read system type failed: {e}") from e
         sn = self._sdk("read serial number", dhd.getSerialNumber, dev_id)
         self.serial_number = sn if sn >= 0 else None
-        self._call("set gravity compensation", dhd.setGravityCompensation,
-                   bool(self.gravity_compensation), dev_id)
+        self._call(
+            "set gravity compensation",
+            dhd.setGravityCompensation,
+            bool(self.gravity_compensation),
+            dev_id,
+        )
         if self.force_limit_N is None:
             self.force_limit_N = rated_force_N(self.device_type)
         self._call("set force limit", dhd.setMaxForce, float(self.force_limit_N), dev_id)
@@ -252,8 +273,12 @@ class ForceDimensionDevice(HapticDevice):
                 raise DeviceError(msg)
             log.error("%s", msg)
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         # Close always; a failure to close must not hide the exception that ended the block.
         try:
             self.close()
@@ -268,14 +293,14 @@ class ForceDimensionDevice(HapticDevice):
         """End-effector position (m)."""
         dev_id = self._require_open()
         out = [0.0, 0.0, 0.0]
-        self._call("read position", self._dhd.getPosition, out, dev_id)
+        self._call("read position", self._api.getPosition, out, dev_id)
         return (out[0], out[1], out[2])
 
     def velocity(self) -> Vec3:
         """End-effector linear velocity (m/s), the SDK's windowed estimate."""
         dev_id = self._require_open()
         out = [0.0, 0.0, 0.0]
-        rc = self._sdk("read velocity", self._dhd.getLinearVelocity, out, dev_id)
+        rc = self._sdk("read velocity", self._api.getLinearVelocity, out, dev_id)
         if rc < 0:
             code, _ = self._last_error()
             if code == self._errors.TIMEOUT:
@@ -297,11 +322,12 @@ class ForceDimensionDevice(HapticDevice):
             self._fault()
             raise DeviceError(f"non-finite force command {f!r}; forces disabled")
         norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+        assert self.force_limit_N is not None  # open() sets it before the device is open
         limit = float(self.force_limit_N)
         if norm > limit:
             s = limit / norm
             fx, fy, fz = fx * s, fy * s, fz * s
-        self._call("set force", self._dhd.setForce, (fx, fy, fz), dev_id)
+        self._call("set force", self._api.setForce, (fx, fy, fz), dev_id)
         self.last_force = (fx, fy, fz)
 
     def enable_force(self, on: bool) -> None:
@@ -312,22 +338,22 @@ class ForceDimensionDevice(HapticDevice):
             if not self.is_open:
                 return
             if self._faulted:
-                self._quiet(self._dhd.enableForce, False, self.device_id)
+                self._quiet(self._api.enableForce, False, self.device_id)
             else:
-                self._call("disable forces", self._dhd.enableForce, False, self.device_id)
+                self._call("disable forces", self._api.enableForce, False, self.device_id)
             self._forces_on = False
             return
         dev_id = self._require_open()
-        self._call("set force", self._dhd.setForce, _ZERO, dev_id)
+        self._call("set force", self._api.setForce, _ZERO, dev_id)
         self.last_force = _ZERO
-        self._call("enable forces", self._dhd.enableForce, True, dev_id)
+        self._call("enable forces", self._api.enableForce, True, dev_id)
         self._forces_on = True
         self._faulted = False
 
     def buttons(self) -> int:
         """The button bitmask (bit i set: button i pressed)."""
         dev_id = self._require_open()
-        return int(self._sdk("read buttons", self._dhd.getButtonMask, dev_id))
+        return int(self._sdk("read buttons", self._api.getButtonMask, dev_id))
 
     # ------------------------------------------------------------------ helpers
 
@@ -335,6 +361,13 @@ class ForceDimensionDevice(HapticDevice):
         if self.device_id is None:
             raise DeviceError("Force Dimension device is not open")
         return self.device_id
+
+    @property
+    def _api(self) -> ModuleType:
+        """The bindings' `dhd` module; open() loads it before the device counts as open."""
+        if self._dhd is None:
+            raise DeviceError("Force Dimension device is not open")
+        return self._dhd
 
     def _sdk(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
         """Call the bindings; an exception from them (ctypes argument errors, unknown enum
@@ -362,6 +395,8 @@ class ForceDimensionDevice(HapticDevice):
     def _last_error(self) -> tuple[int | None, str]:
         """(code, "text (dhd error N)") of the SDK's last error in this thread."""
         dhd = self._dhd
+        if dhd is None:  # the SDK was never loaded: nothing to ask
+            return None, "unknown error"
         try:
             code = int(dhd.errorGetLast())
         except Exception:
@@ -387,4 +422,3 @@ class ForceDimensionDevice(HapticDevice):
         except Exception:
             return False
         return rc is None or rc >= 0
-

@@ -114,15 +114,24 @@ class NetFTSensor(ForceSensor):
     `bad_packets` (datagrams that are not a whole number of records).
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = RDT_PORT,
-                 counts_per_force: float = 1e6, counts_per_torque: float = 1e6,
-                 timeout_s: float = 0.1, connect_timeout_s: float = 1.0,
-                 bias_on_open: bool = True) -> None:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = RDT_PORT,
+        counts_per_force: float = 1e6,
+        counts_per_torque: float = 1e6,
+        timeout_s: float = 0.1,
+        connect_timeout_s: float = 1.0,
+        bias_on_open: bool = True,
+    ) -> None:
         if not 0 < port < 65536:
             raise ValueError(f"Net F/T port must be 1..65535, got {port}")
-        for name, v in (("counts_per_force", counts_per_force),
-                        ("counts_per_torque", counts_per_torque), ("timeout_s", timeout_s),
-                        ("connect_timeout_s", connect_timeout_s)):
+        for name, v in (
+            ("counts_per_force", counts_per_force),
+            ("counts_per_torque", counts_per_torque),
+            ("timeout_s", timeout_s),
+            ("connect_timeout_s", connect_timeout_s),
+        ):
             if not v > 0:
                 raise ValueError(f"Net F/T {name} must be > 0, got {v}")
         self.host = host
@@ -172,14 +181,18 @@ class NetFTSensor(ForceSensor):
             return
         self._reset_state()
         try:
-            family, _, _, _, addr = socket.getaddrinfo(self.host, self.port,
-                                                       type=socket.SOCK_DGRAM)[0]
+            family, _, _, _, addr = socket.getaddrinfo(
+                self.host, self.port, type=socket.SOCK_DGRAM
+            )[0]
         except socket.gaierror as e:
             msg = f"cannot resolve Net F/T host {self.host!r}: {e.strerror}"
             raise DeviceError(msg) from None
+        ip = addr[0]
+        if not isinstance(ip, str):  # IPv4/IPv6 addresses are (host, port, ...)
+            raise DeviceError(f"Net F/T host {self.host!r} resolved to a non-IP address {addr!r}")
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
-            sock.bind((_local_bind_host(family, addr[0]), 0))
+            sock.bind((_local_bind_host(family, ip), 0))
             sock.connect(addr)  # only the sensor's datagrams are delivered to this socket
             self.local_address = sock.getsockname()
             self._await_first(sock)
@@ -189,14 +202,16 @@ class NetFTSensor(ForceSensor):
             if isinstance(e, ConnectionRefusedError):
                 raise DeviceError(self._unreachable()) from None
             if isinstance(e, OSError):
-                raise DeviceError(f"cannot reach Net F/T at {self.where}: "
-                                  f"{e.strerror or e}") from None
+                raise DeviceError(
+                    f"cannot reach Net F/T at {self.where}: {e.strerror or e}"
+                ) from None
             raise
         sock.settimeout(_RECV_TIMEOUT_S)
         self._sock = sock
         self._stop.clear()
-        self._thread = threading.Thread(target=self._receive, name=f"netft-{self.where}",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self._receive, name=f"netft-{self.where}", daemon=True
+        )
         self._thread.start()
         if self.bias_on_open:
             self.bias()
@@ -209,8 +224,9 @@ class NetFTSensor(ForceSensor):
         while True:
             now = time.monotonic()
             if now >= deadline:
-                raise DeviceError(f"no answer from Net F/T at {self.where} within "
-                                  f"{self.connect_timeout_s:g} s")
+                raise DeviceError(
+                    f"no answer from Net F/T at {self.where} within {self.connect_timeout_s:g} s"
+                )
             if now >= resend:
                 sock.send(start)
                 resend = now + _RESEND_S
@@ -224,8 +240,9 @@ class NetFTSensor(ForceSensor):
                 return
 
     def _unreachable(self) -> str:
-        return (f"no answer from Net F/T at {self.where}: port unreachable "
-                "(nothing is listening there)")
+        return (
+            f"no answer from Net F/T at {self.where}: port unreachable (nothing is listening there)"
+        )
 
     def close(self) -> None:
         """Stop the stream (RDT command 0) and release the socket. Safe to call twice."""
@@ -286,17 +303,26 @@ class NetFTSensor(ForceSensor):
                     self.missed += d - 1
                     if not self._warned_gap:
                         self._warned_gap = True
-                        log.warning("Net F/T at %s: %d sample(s) missed (rdt_sequence %d "
-                                    "after %d); further gaps are only counted (stats())",
-                                    self.where, d - 1, seq, last)
+                        log.warning(
+                            "Net F/T at %s: %d sample(s) missed (rdt_sequence %d "
+                            "after %d); further gaps are only counted (stats())",
+                            self.where,
+                            d - 1,
+                            seq,
+                            last,
+                        )
             self._last_seq = seq
             if status:
                 self.status_errors += 1
                 self.last_status = status
                 if not self._warned_status:
                     self._warned_status = True
-                    log.warning("Net F/T at %s reports status 0x%08x; further ones are only "
-                                "counted (stats())", self.where, status)
+                    log.warning(
+                        "Net F/T at %s reports status 0x%08x; further ones are only "
+                        "counted (stats())",
+                        self.where,
+                        status,
+                    )
             self._latest = (t_ns, fx / cf, fy / cf, fz / cf, tx / ct, ty / ct, tz / ct)
             self.samples += 1
             self._arrivals.append(t_ns)
@@ -358,9 +384,13 @@ class NetFTSensor(ForceSensor):
         span = a[-1] - a[0] if k >= 2 else 0
         s = self._latest
         return {
-            "samples": self.samples, "gaps": self.gaps, "missed": self.missed,
-            "late": self.late, "restarts": self.restarts,
-            "status_errors": self.status_errors, "last_status": self.last_status,
+            "samples": self.samples,
+            "gaps": self.gaps,
+            "missed": self.missed,
+            "late": self.late,
+            "restarts": self.restarts,
+            "status_errors": self.status_errors,
+            "last_status": self.last_status,
             "bad_packets": self.bad_packets,
             "rate_hz": (k - 1) * 1e9 / span if span > 0 else 0.0,
             "age_ms": (time.monotonic_ns() - s[0]) / 1e6 if s is not None else None,

@@ -18,10 +18,11 @@ What the thread answers (FRI's rules):
   to the controller's interpolated joint position (ipoData.jointPosition, else the commanded or
   measured one) and the orientation to keep is taken there. Each period the driver moves a
   Cartesian set point towards the latest target by at most `max_cart_speed * dt`, solves the
-  IK for it from the last commanded joints (`devices.kinematics`, no restarts: no jumps
-  between configurations), clamps into the joint position limits, and scales the joint step
-  so that no joint moves faster than its velocity limit over the answer period. Nothing beyond
-  a limit is ever sent.
+  IK for it from the last commanded joints (`devices.fri.kinematics`, no restarts: no jumps
+  between configurations), and passes the result through the command guard
+  (`devices.fri.guard.CommandGuard`): clamped into the joint position limits, the joint step
+  scaled so that no joint moves faster than its velocity limit over the answer period, a
+  non-finite result replaced by the last command. Nothing beyond a limit is ever sent.
 - COMMANDING_ACTIVE but not fit to command (connection quality below GOOD, a client command
   mode other than POSITION, anchored outside the configured limits, or closing): the driver
   keeps answering with the last commanded joints, unchanged. It does not fall silent or send
@@ -36,7 +37,7 @@ Frames: `position()`, `velocity()` and `command()` are in the robot's base frame
 Cartesian here is the driver's own forward kinematics.
 
 Safety notes for hardware: the default limits are the data-sheet values of the model (see
-`devices.kinematics`); check them against your robot and set tighter ones (and a lower
+`devices.fri.kinematics`); check them against your robot and set tighter ones (and a lower
 `max_cart_speed`) for first runs. The KUKA safety configuration stays in charge: if this
 process dies, the controller sees the answers stop and ends the overlay itself.
 """
@@ -52,6 +53,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from devices.fri.guard import CommandGuard, JointLimits
 from devices.fri.kinematics import IiwaKinematics, get_model
 from devices.fri.protocol import (
     COMMAND_MESSAGE_ID,
@@ -69,8 +71,11 @@ from devices.fri.protocol import (
 from devices.interfaces import DeviceError, Robot, Vec3
 
 DEFAULT_PORT = 30200
-_ANSWERING = (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY,
-              SessionState.COMMANDING_WAIT)
+_ANSWERING = (
+    SessionState.MONITORING_WAIT,
+    SessionState.MONITORING_READY,
+    SessionState.COMMANDING_WAIT,
+)
 
 
 def _vec(x: Sequence[float], n: int, what: str) -> np.ndarray:
@@ -99,16 +104,30 @@ class FRIRobot(Robot):
         velocity_tau_s: time constant of the low-pass on the differentiated tool position.
         ik_iterations: IK iterations per answer (the rest carries over to the next period).
         ik_damping: constant LM damping of the per-period IK (smooth near singularities).
+
+    `guard` is the `devices.fri.guard.CommandGuard` (of q_min, q_max, qd_max) that every joint
+    command goes through; its clamp counts are the `velocity_limited` and `position_limited`
+    counters of `status()`.
     """
 
-    def __init__(self, controller_host: str = "127.0.0.1", bind_host: str = "127.0.0.1",
-                 port: int = DEFAULT_PORT, model: str = "iiwa14",
-                 tool: Sequence[float] = (0.0, 0.0, 0.0), start_timeout_s: float = 2.0,
-                 q_min: Sequence[float] | None = None, q_max: Sequence[float] | None = None,
-                 qd_max: Sequence[float] | None = None,
-                 origin: Sequence[float] = (0.0, 0.0, 0.0), max_cart_speed: float | None = 0.25,
-                 silence_timeout_s: float = 1.0, velocity_tau_s: float = 0.005,
-                 ik_iterations: int = 2, ik_damping: float = 1e-6) -> None:
+    def __init__(
+        self,
+        controller_host: str = "127.0.0.1",
+        bind_host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        model: str = "iiwa14",
+        tool: Sequence[float] = (0.0, 0.0, 0.0),
+        start_timeout_s: float = 2.0,
+        q_min: Sequence[float] | None = None,
+        q_max: Sequence[float] | None = None,
+        qd_max: Sequence[float] | None = None,
+        origin: Sequence[float] = (0.0, 0.0, 0.0),
+        max_cart_speed: float | None = 0.25,
+        silence_timeout_s: float = 1.0,
+        velocity_tau_s: float = 0.005,
+        ik_iterations: int = 2,
+        ik_damping: float = 1e-6,
+    ) -> None:
         m = get_model(model)
         self.controller_host = controller_host
         self.bind_host = bind_host
@@ -118,8 +137,10 @@ class FRIRobot(Robot):
         self.q_min = m.q_min if q_min is None else _vec(q_min, 7, "q_min")
         self.q_max = m.q_max if q_max is None else _vec(q_max, 7, "q_max")
         self.qd_max = m.qd_max if qd_max is None else _vec(qd_max, 7, "qd_max")
-        if np.any(self.q_min > self.q_max) or np.any(self.qd_max <= 0.0):
-            raise ValueError("need q_min <= q_max and qd_max > 0")
+        # raises ValueError unless q_min <= q_max and qd_max > 0
+        self.guard = CommandGuard(
+            JointLimits(tuple(self.q_min), tuple(self.q_max), tuple(self.qd_max))
+        )
         if np.any(self.q_min < m.q_min) or np.any(self.q_max > m.q_max):
             raise ValueError(f"joint limits wider than the {m.name}'s own")
         self.kin = IiwaKinematics(m, tool, self.q_min, self.q_max)
@@ -166,10 +187,22 @@ class FRIRobot(Robot):
         self._q_cmd: np.ndarray | None = None
         self._R_ref: np.ndarray | None = None
         self._target: np.ndarray | None = None
-        self.counters = {"packets": 0, "dropped": 0, "stale": 0, "rejected": 0, "foreign": 0,
-                         "answers": 0, "commands": 0, "header_only": 0, "velocity_limited": 0,
-                         "position_limited": 0, "cart_limited": 0, "ik_unconverged": 0}
+        self.counters = {
+            "packets": 0,
+            "dropped": 0,
+            "stale": 0,
+            "rejected": 0,
+            "foreign": 0,
+            "answers": 0,
+            "commands": 0,
+            "header_only": 0,
+            "velocity_limited": 0,
+            "position_limited": 0,
+            "cart_limited": 0,
+            "ik_unconverged": 0,
+        }
         self._last_reject: str | None = None
+        self.guard.reset_counts()  # feeds velocity_limited and position_limited
 
     # ------------------------------------------------------------------ life cycle
 
@@ -187,16 +220,18 @@ class FRIRobot(Robot):
         try:  # datagrams come from a numeric address; "localhost" must match it
             self._controller_ip = socket.gethostbyname(self.controller_host)
         except OSError as e:
-            raise DeviceError(f"cannot resolve FRI controller host {self.controller_host!r}: "
-                              f"{e}") from None
+            raise DeviceError(
+                f"cannot resolve FRI controller host {self.controller_host!r}: {e}"
+            ) from None
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.bind((self.bind_host, self.port))
         except OSError as e:
             sock.close()
             if e.errno == errno.EADDRINUSE:
-                raise DeviceError(f"FRI port UDP {where} is busy (another FRI client "
-                                  "running?)") from None
+                raise DeviceError(
+                    f"FRI port UDP {where} is busy (another FRI client running?)"
+                ) from None
             raise DeviceError(f"cannot bind FRI port UDP {where}: {e.strerror or e}") from None
         sock.settimeout(0.05)
         self._sock = sock
@@ -206,16 +241,19 @@ class FRIRobot(Robot):
             c = self.counters
             extra = ""
             if c["foreign"]:
-                extra += (f"; ignored {c['foreign']} datagrams from senders other than "
-                          f"{self.controller_host}")
+                extra += (
+                    f"; ignored {c['foreign']} datagrams from senders other than "
+                    f"{self.controller_host}"
+                )
             if c["rejected"]:
                 extra += f"; rejected {c['rejected']} malformed ({self._last_reject})"
             err = self._error
             self._shutdown()
             if err is not None:
                 raise DeviceError(f"FRI receive thread failed on {where}: {err}") from None
-            raise DeviceError(f"no FRI controller message on {where} within "
-                              f"{self.start_timeout_s:g} s{extra}")
+            raise DeviceError(
+                f"no FRI controller message on {where} within {self.start_timeout_s:g} s{extra}"
+            )
 
     def close(self) -> None:
         """Hold, let the controller receive the held command, stop the thread, release the
@@ -244,15 +282,17 @@ class FRIRobot(Robot):
 
     # ------------------------------------------------------------------ Robot interface
 
-    def _need(self) -> None:
-        if self._p_meas is None:
+    def _need(self) -> tuple[np.ndarray, np.ndarray]:
+        """The measured joints and tool position; DeviceError before the first message."""
+        if self._q_meas is None or self._p_meas is None:
             raise DeviceError("FRI robot is not open (no controller message yet)")
+        return self._q_meas, self._p_meas
 
     def position(self) -> Vec3:
         """Measured tool position (m): forward kinematics of the measured joints."""
         with self._lock:
-            self._need()
-            p = self._p_meas - self.origin
+            _, p_meas = self._need()
+            p = p_meas - self.origin
         return (float(p[0]), float(p[1]), float(p[2]))
 
     def velocity(self) -> Vec3:
@@ -283,16 +323,18 @@ class FRIRobot(Robot):
             raise DeviceError(f"FRI receive thread failed: {self._error}")
         age = time.monotonic() - self._last_rx
         if age > self.silence_timeout_s:
-            raise DeviceError(f"FRI controller {self.controller_host} silent for {age:.2f} s "
-                              f"on {self.bind_host}:{self.port}")
+            raise DeviceError(
+                f"FRI controller {self.controller_host} silent for {age:.2f} s "
+                f"on {self.bind_host}:{self.port}"
+            )
 
     # ------------------------------------------------------------------ extras
 
     def joint_positions(self) -> tuple[float, ...]:
         """Measured joints (rad)."""
         with self._lock:
-            self._need()
-            return tuple(float(x) for x in self._q_meas)
+            q_meas, _ = self._need()
+            return tuple(float(x) for x in q_meas)
 
     def commanded_joint_positions(self) -> tuple[float, ...] | None:
         """The joints last sent (rad), None before COMMANDING_ACTIVE."""
@@ -326,8 +368,7 @@ class FRIRobot(Robot):
                 "receive_multiplier": self._multiplier,
                 "client_command_mode": None if self._mode is None else self._mode.name,
                 "open": self._thread is not None,
-                "last_message_age_s": (time.monotonic() - self._last_rx
-                                       if self._last_rx else None),
+                "last_message_age_s": (time.monotonic() - self._last_rx if self._last_rx else None),
                 "last_reject": self._last_reject,
                 "error": None if self._error is None else str(self._error),
             }
@@ -433,10 +474,12 @@ class FRIRobot(Robot):
                 anchor = q
             qc = np.array(anchor, dtype=float)
             bad = None
-            if not self.kin.within_limits(qc, 1e-9):
+            if not self.guard.within_limits(qc, 1e-9):
                 worst = int(np.argmax(np.maximum(qc - self.q_max, self.q_min - qc)))
-                bad = (f"robot at A{worst + 1} = {math.degrees(qc[worst]):.2f} deg, outside "
-                       "the configured joint limits")
+                bad = (
+                    f"robot at A{worst + 1} = {math.degrees(qc[worst]):.2f} deg, outside "
+                    "the configured joint limits"
+                )
             _, R = self.kin.fk(qc)
             with self._lock:
                 self._q_cmd, self._R_ref, self._anchor_bad = qc, R, bad
@@ -447,11 +490,13 @@ class FRIRobot(Robot):
         if closing:
             reason = "closing"
         elif qual is None or qual < ConnectionQuality.GOOD:
-            reason = (f"connection quality {qual.name if qual is not None else 'unknown'} "
-                      "(below GOOD)")
+            reason = (
+                f"connection quality {qual.name if qual is not None else 'unknown'} (below GOOD)"
+            )
         elif m.client_command_mode not in (None, ClientCommandMode.POSITION):
-            reason = (f"client command mode {m.client_command_mode.name} (only POSITION is "
-                      "supported)")
+            reason = (
+                f"client command mode {m.client_command_mode.name} (only POSITION is supported)"
+            )
         elif self._anchor_bad is not None:
             reason = self._anchor_bad
         if reason is None and target is not None:
@@ -474,27 +519,26 @@ class FRIRobot(Robot):
         if self.max_cart_speed is not None and dist > self.max_cart_speed * dt:
             delta *= self.max_cart_speed * dt / dist
             c["cart_limited"] += 1
-        r = self.kin.ik(p0 + delta, q0, self._R_ref, max_iter=self.ik_iterations,
-                        restarts=0, damping=self.ik_damping)
+        r = self.kin.ik(
+            p0 + delta,
+            q0,
+            self._R_ref,
+            max_iter=self.ik_iterations,
+            restarts=0,
+            damping=self.ik_damping,
+        )
         if not r.converged:
             c["ik_unconverged"] += 1
-        dq = r.q - q0
-        step = self.qd_max * dt
-        ratio = float(np.max(np.abs(dq) / step))
-        if ratio > 1.0:
-            dq /= ratio
-            np.clip(dq, -step, step, out=dq)
-            c["velocity_limited"] += 1
-        q1 = q0 + dq
-        if np.any(q1 < self.q_min) or np.any(q1 > self.q_max):
-            np.clip(q1, self.q_min, self.q_max, out=q1)
-            c["position_limited"] += 1
-        if np.all(np.isfinite(q1)):
-            with self._lock:
-                self._q_cmd = q1
+        g = self.guard
+        q1 = g.apply(q0, r.q, dt)  # a non-finite r.q gives q0 back: the command holds
+        with self._lock:
+            self._q_cmd = q1
+            c["velocity_limited"] = g.velocity_clamps
+            c["position_limited"] = g.position_clamps
 
-    def _publish(self, m: MonitoringMessage, on: bool | None, reason: str | None,
-                 active: bool) -> None:
+    def _publish(
+        self, m: MonitoringMessage, on: bool | None, reason: str | None, active: bool
+    ) -> None:
         """Make a message's session state and the decision taken on it visible to status()
         together, so a reader never sees a new state with the previous state's reason."""
         with self._lock:

@@ -2,7 +2,7 @@
 
 FRI 1.x commands joint positions, so Cartesian teleoperation needs the arm's kinematics and an
 IK step every send period. Both the real driver (`devices.fri`) and the simulated controller
-(`sim_backends.fri_sim`) use this module, so the simulated tool and the driver agree exactly.
+(`sim_backends.standins.fri`) use this module, so the simulated tool and the driver agree exactly.
 
 DH convention (standard/distal DH, `T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`), a_i = 0:
 
@@ -43,12 +43,15 @@ never jumps to another configuration.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import numpy as np
 
 Vec3 = tuple[float, float, float]
+Vector: TypeAlias = Sequence[float] | np.ndarray
+"""Joint values or a point: a sequence of floats or a numpy array."""
 
 _DEG = math.pi / 180.0
 
@@ -83,10 +86,20 @@ class IiwaModel:
 _ALPHA = tuple(a * _DEG for a in (-90.0, 90.0, 90.0, -90.0, -90.0, 90.0, 0.0))
 _Q_LIMIT_DEG = (170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0)
 
-IIWA14 = IiwaModel("iiwa14", (0.360, 0.0, 0.420, 0.0, 0.400, 0.0, 0.126), _ALPHA, _Q_LIMIT_DEG,
-                   (85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0))
-IIWA7 = IiwaModel("iiwa7", (0.340, 0.0, 0.400, 0.0, 0.400, 0.0, 0.126), _ALPHA, _Q_LIMIT_DEG,
-                  (98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0))
+IIWA14 = IiwaModel(
+    "iiwa14",
+    (0.360, 0.0, 0.420, 0.0, 0.400, 0.0, 0.126),
+    _ALPHA,
+    _Q_LIMIT_DEG,
+    (85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0),
+)
+IIWA7 = IiwaModel(
+    "iiwa7",
+    (0.340, 0.0, 0.400, 0.0, 0.400, 0.0, 0.126),
+    _ALPHA,
+    _Q_LIMIT_DEG,
+    (98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0),
+)
 MODELS: dict[str, IiwaModel] = {m.name: m for m in (IIWA14, IIWA7)}
 
 HOME = np.array([0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0]) * _DEG
@@ -100,8 +113,9 @@ def get_model(model: str | IiwaModel) -> IiwaModel:
     try:
         return MODELS[model]
     except KeyError:
-        raise ValueError(f"unknown iiwa model {model!r}; choose one of "
-                         f"{', '.join(MODELS)}") from None
+        raise ValueError(
+            f"unknown iiwa model {model!r}; choose one of {', '.join(MODELS)}"
+        ) from None
 
 
 def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -150,9 +164,13 @@ class IiwaKinematics:
         q_min, q_max: joint position limits (rad); default the model's.
     """
 
-    def __init__(self, model: str | IiwaModel = "iiwa14", tool: Sequence[float] = (0.0, 0.0, 0.0),
-                 q_min: Sequence[float] | None = None,
-                 q_max: Sequence[float] | None = None) -> None:
+    def __init__(
+        self,
+        model: str | IiwaModel = "iiwa14",
+        tool: Vector = (0.0, 0.0, 0.0),
+        q_min: Vector | None = None,
+        q_max: Vector | None = None,
+    ) -> None:
         self.model = get_model(model)
         self.tool = np.array(tool, dtype=float).reshape(3)
         self._tool = tuple(float(t) for t in self.tool)
@@ -166,7 +184,7 @@ class IiwaKinematics:
 
     # ------------------------------------------------------------------ forward kinematics
 
-    def _frames(self, q: Sequence[float]) -> tuple[list, list, np.ndarray, list]:
+    def _frames(self, q: Vector) -> tuple[list[Vec3], list[Vec3], np.ndarray, list[float]]:
         """Joint axes z_(i-1) and their origins (base frame) for joints 1..7, the flange's R
         and the tool point, in plain float arithmetic: several times faster than numpy
         products of 4x4 matrices for seven joints, which matters at a 1 ms send period."""
@@ -174,8 +192,8 @@ class IiwaKinematics:
         r10, r11, r12 = 0.0, 1.0, 0.0
         r20, r21, r22 = 0.0, 0.0, 1.0
         px = py = pz = 0.0
-        axes = []
-        origins = []
+        axes: list[Vec3] = []
+        origins: list[Vec3] = []
         d, ca_, sa_ = self._d, self._ca, self._sa
         for i in range(7):
             axes.append((r02, r12, r22))
@@ -190,28 +208,40 @@ class IiwaKinematics:
             # R <- R Rz(q) Rx(alpha), Rz Rx = [[ct, -st ca, st sa], [st, ct ca, -ct sa],
             # [0, sa, ca]]
             a01, a02, a11, a12 = -st * ca, st * sa, ct * ca, -ct * sa
-            r00, r01, r02 = (r00 * ct + r01 * st, r00 * a01 + r01 * a11 + r02 * sa,
-                             r00 * a02 + r01 * a12 + r02 * ca)
-            r10, r11, r12 = (r10 * ct + r11 * st, r10 * a01 + r11 * a11 + r12 * sa,
-                             r10 * a02 + r11 * a12 + r12 * ca)
-            r20, r21, r22 = (r20 * ct + r21 * st, r20 * a01 + r21 * a11 + r22 * sa,
-                             r20 * a02 + r21 * a12 + r22 * ca)
+            r00, r01, r02 = (
+                r00 * ct + r01 * st,
+                r00 * a01 + r01 * a11 + r02 * sa,
+                r00 * a02 + r01 * a12 + r02 * ca,
+            )
+            r10, r11, r12 = (
+                r10 * ct + r11 * st,
+                r10 * a01 + r11 * a11 + r12 * sa,
+                r10 * a02 + r11 * a12 + r12 * ca,
+            )
+            r20, r21, r22 = (
+                r20 * ct + r21 * st,
+                r20 * a01 + r21 * a11 + r22 * sa,
+                r20 * a02 + r21 * a12 + r22 * ca,
+            )
         tx, ty, tz = self._tool
-        tip = [px + r00 * tx + r01 * ty + r02 * tz, py + r10 * tx + r11 * ty + r12 * tz,
-               pz + r20 * tx + r21 * ty + r22 * tz]
+        tip = [
+            px + r00 * tx + r01 * ty + r02 * tz,
+            py + r10 * tx + r11 * ty + r12 * tz,
+            pz + r20 * tx + r21 * ty + r22 * tz,
+        ]
         R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
         return axes, origins, R, tip
 
-    def fk(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    def fk(self, q: Vector) -> tuple[np.ndarray, np.ndarray]:
         """Tool position (m, base frame) and flange/tool orientation (3x3) at joints q (rad)."""
         _, _, R, p = self._frames(q)
         return np.array(p), R
 
-    def position(self, q: Sequence[float]) -> np.ndarray:
+    def position(self, q: Vector) -> np.ndarray:
         """Tool position (m, base frame)."""
         return np.array(self._frames(q)[3])
 
-    def fk_jacobian(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def fk_jacobian(self, q: Vector) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Tool position, orientation and the 6x7 geometric Jacobian (rows vx vy vz wx wy wz:
         column i is z_(i-1) x (p - o_(i-1)) over z_(i-1)) in one pass."""
         axes, origins, R, p = self._frames(q)
@@ -227,18 +257,19 @@ class IiwaKinematics:
             rows[5].append(zz)
         return np.array(p), R, np.array(rows)
 
-    def jacobian(self, q: Sequence[float]) -> np.ndarray:
+    def jacobian(self, q: Vector) -> np.ndarray:
         """The 6x7 geometric Jacobian at the tool point."""
         return self.fk_jacobian(q)[2]
 
-    def within_limits(self, q: Sequence[float], tol: float = 0.0) -> bool:
+    def within_limits(self, q: Vector, tol: float = 0.0) -> bool:
         qa = np.asarray(q, dtype=float)
         return bool(np.all(qa >= self.q_min - tol) and np.all(qa <= self.q_max + tol))
 
     # ------------------------------------------------------------------ inverse kinematics
 
-    def _residual(self, q: np.ndarray, p_t: np.ndarray, R_t: np.ndarray | None,
-                  w: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+    def _residual(
+        self, q: np.ndarray, p_t: np.ndarray, R_t: np.ndarray | None, w: float
+    ) -> tuple[np.ndarray, np.ndarray, float, float]:
         p, R, J = self.fk_jacobian(q)
         ep = p_t - p
         np_ = math.sqrt(float(ep @ ep))
@@ -249,9 +280,17 @@ class IiwaKinematics:
         J[3:] *= w
         return e, J, np_, math.sqrt(float(er @ er))
 
-    def _solve(self, q: np.ndarray, p_t: np.ndarray, R_t: np.ndarray | None, max_iter: int,
-               tol: float, rot_tol: float, damping: float,
-               w: float) -> tuple[np.ndarray, bool, float, float, int]:
+    def _solve(
+        self,
+        q: np.ndarray,
+        p_t: np.ndarray,
+        R_t: np.ndarray | None,
+        max_iter: int,
+        tol: float,
+        rot_tol: float,
+        damping: float,
+        w: float,
+    ) -> tuple[np.ndarray, bool, float, float, int]:
         lo, hi = self.q_min, self.q_max
         e, J, ep, er = self._residual(q, p_t, R_t, w)
         E = float(e @ e)
@@ -267,7 +306,7 @@ class IiwaKinematics:
             while free.any():
                 Jf = J[:, free]
                 H = Jf.T @ Jf
-                H.flat[::H.shape[0] + 1] += mu * E + damping
+                H.flat[:: H.shape[0] + 1] += mu * E + damping
                 q_new = q.copy()
                 q_new[free] += np.linalg.solve(H, g[free])
                 clipped = (q_new < lo) | (q_new > hi)
@@ -300,8 +339,9 @@ class IiwaKinematics:
         M[..., 2, 1], M[..., 2, 2] = sa, ca
         return M
 
-    def arm_angle_solutions(self, p_target: Sequence[float], R_target: np.ndarray,
-                            psi: np.ndarray, q_ref: Sequence[float] = HOME) -> np.ndarray:
+    def arm_angle_solutions(
+        self, p_target: Vector, R_target: np.ndarray, psi: np.ndarray, q_ref: Vector = HOME
+    ) -> np.ndarray:
         """All closed-form solutions of a tool pose on a grid of arm angles psi.
 
         The iiwa is a spherical-revolute-spherical arm: axes 1-3 meet at the shoulder S,
@@ -344,8 +384,7 @@ class IiwaKinematics:
         k = 0
         for s2 in (1.0, -1.0):
             q2 = s2 * np.arccos(np.clip(u[:, 2], -1.0, 1.0))
-            q1 = np.where(np.abs(np.sin(q2)) > 1e-9, np.arctan2(s2 * u[:, 1], s2 * u[:, 0]),
-                          qr[0])
+            q1 = np.where(np.abs(np.sin(q2)) > 1e-9, np.arctan2(s2 * u[:, 1], s2 * u[:, 0]), qr[0])
             R02 = self._rzrx(q1, 0) @ self._rzrx(q2, 1)
             for s4 in (1.0, -1.0):
                 q4 = np.full(len(psi), s4 * q4abs)
@@ -360,8 +399,9 @@ class IiwaKinematics:
                 w = np.einsum("nji,j->ni", R04, z7)
                 for s6 in (1.0, -1.0):
                     q6 = s6 * np.arccos(np.clip(w[:, 2], -1.0, 1.0))
-                    q5 = np.where(np.abs(np.sin(q6)) > 1e-9,
-                                  np.arctan2(s6 * w[:, 1], s6 * w[:, 0]), qr[4])
+                    q5 = np.where(
+                        np.abs(np.sin(q6)) > 1e-9, np.arctan2(s6 * w[:, 1], s6 * w[:, 0]), qr[4]
+                    )
                     R06 = R04 @ self._rzrx(q5, 4) @ self._rzrx(q6, 5)
                     M = np.einsum("nji,jk->nik", R06, R)
                     q7 = np.arctan2(M[:, 1, 0], M[:, 0, 0])
@@ -370,10 +410,14 @@ class IiwaKinematics:
         return out
 
     def _violation(self, Q: np.ndarray) -> np.ndarray:
-        return (np.maximum(0.0, Q - self.q_max) + np.maximum(0.0, self.q_min - Q)).sum(axis=-1)
+        v: np.ndarray = (np.maximum(0.0, Q - self.q_max) + np.maximum(0.0, self.q_min - Q)).sum(
+            axis=-1
+        )
+        return v
 
-    def global_ik(self, p_target: Sequence[float], R_target: np.ndarray,
-                  q_ref: Sequence[float] = HOME, grid: int = 360) -> np.ndarray | None:
+    def global_ik(
+        self, p_target: Vector, R_target: np.ndarray, q_ref: Vector = HOME, grid: int = 360
+    ) -> np.ndarray | None:
         """An in-limit closed-form solution of a full pose near q_ref, or None if the pose
         is out of reach (or only reachable outside the limits, then the least violating one
         is returned clipped). Scans the arm angle on `grid` points in all 8 branches; when no
@@ -390,10 +434,12 @@ class IiwaKinematics:
         feasible = V <= 0.0
         if feasible.any():
             D = np.where(feasible, ((Q - qr) ** 2).sum(axis=-1), np.inf)
-            i, j = np.unravel_index(int(np.argmin(D)), D.shape)
-            return Q[i, j].copy()
+            i, j = (int(x) for x in np.unravel_index(int(np.argmin(D)), D.shape))
+            q_best: np.ndarray = Q[i, j].copy()
+            return q_best
         step = 2.0 * math.pi / grid
-        best_v, best_q = math.inf, None
+        best_v = math.inf
+        best_q: np.ndarray | None = None
         g = (math.sqrt(5.0) - 1.0) / 2.0
         for br in range(8):
             j = int(np.argmin(V[br]))
@@ -424,10 +470,12 @@ class IiwaKinematics:
                 best_q = self.arm_angle_solutions(p_target, R_target, np.array([x]), qr)[br, 0]
         if best_q is None:
             return None
-        return np.clip(best_q, self.q_min, self.q_max)
+        clipped: np.ndarray = np.clip(best_q, self.q_min, self.q_max)
+        return clipped
 
-    def _starts(self, q0: np.ndarray, p_t: np.ndarray, R_t: np.ndarray | None,
-                restarts: int, seed: int):
+    def _starts(
+        self, q0: np.ndarray, p_t: np.ndarray, R_t: np.ndarray | None, restarts: int, seed: int
+    ) -> Iterator[np.ndarray]:
         """Start joints for `ik`, lazily: q0; then closed-form solutions near q0 (of the
         requested pose, or for a position only of two candidate orientations: the current
         one and the tool axis pointing away from the shoulder, the orientation of longest
@@ -463,10 +511,20 @@ class IiwaKinematics:
             n += 1
             yield rng.uniform(self.q_min, self.q_max)
 
-    def ik(self, p_target: Sequence[float], q0: Sequence[float],
-           R_target: np.ndarray | None = None, *, max_iter: int = 100, tol: float = 1e-9,
-           rot_tol: float = 1e-9, damping: float = 1e-12, restarts: int = 8, seed: int = 0,
-           rot_weight: float = 0.5) -> IKResult:
+    def ik(
+        self,
+        p_target: Vector,
+        q0: Vector,
+        R_target: np.ndarray | None = None,
+        *,
+        max_iter: int = 100,
+        tol: float = 1e-9,
+        rot_tol: float = 1e-9,
+        damping: float = 1e-12,
+        restarts: int = 8,
+        seed: int = 0,
+        rot_weight: float = 0.5,
+    ) -> IKResult:
         """Joints within the limits that put the tool at p_target (and, if given, the tool
         frame at orientation R_target), starting from q0.
 
@@ -488,13 +546,14 @@ class IiwaKinematics:
         p_t = np.array(p_target, dtype=float).reshape(3)
         R_t = None if R_target is None else np.asarray(R_target, dtype=float).reshape(3, 3)
         q = np.clip(np.array(q0, dtype=float).reshape(7), self.q_min, self.q_max)
-        best: tuple | None = None
+        best: tuple[float, np.ndarray, bool, float, float] | None = None
         total = 0
         attempt = 0
         for q_s0 in self._starts(q, p_t, R_t, restarts, seed):
             attempt += 1
-            q_s, ok, ep, er, it = self._solve(q_s0, p_t, R_t, max_iter, tol, rot_tol, damping,
-                                              rot_weight)
+            q_s, ok, ep, er, it = self._solve(
+                q_s0, p_t, R_t, max_iter, tol, rot_tol, damping, rot_weight
+            )
             total += it
             score = ep + rot_weight * er
             if best is None or ok or score < best[0]:

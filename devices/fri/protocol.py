@@ -171,8 +171,11 @@ def _doubles(values: tuple[float, ...] | list[float]) -> bytes:
 
 
 def _header(h: Header) -> bytes:
-    return (_uint_field(1, h.message_id) + _uint_field(2, h.sequence_counter)
-            + _uint_field(3, h.reflected_sequence_counter))
+    return (
+        _uint_field(1, h.message_id)
+        + _uint_field(2, h.sequence_counter)
+        + _uint_field(3, h.reflected_sequence_counter)
+    )
 
 
 def _finish(body: bytes) -> bytes:
@@ -203,9 +206,14 @@ def encode_monitoring(msg: MonitoringMessage) -> bytes:
     if msg.number_of_joints is not None:
         out += _msg_field(2, _uint_field(1, msg.number_of_joints))
     md = b""
-    for no, v in ((1, msg.measured_joint_position), (2, msg.measured_torque),
-                  (3, msg.commanded_joint_position), (4, msg.commanded_torque),
-                  (5, msg.external_torque)):
+    doubles: tuple[tuple[int, tuple[float, ...] | None], ...] = (
+        (1, msg.measured_joint_position),
+        (2, msg.measured_torque),
+        (3, msg.commanded_joint_position),
+        (4, msg.commanded_torque),
+        (5, msg.external_torque),
+    )
+    for no, v in doubles:
         if v is not None:
             md += _msg_field(no, _doubles(v))
     if msg.timestamp is not None:
@@ -213,10 +221,15 @@ def encode_monitoring(msg: MonitoringMessage) -> bytes:
     if md:
         out += _msg_field(3, md)
     ci = b""
-    for no, v in ((1, msg.session_state), (2, msg.quality), (3, msg.send_period_ms),
-                  (4, msg.receive_multiplier)):
-        if v is not None:
-            ci += _uint_field(no, int(v))
+    uints: tuple[tuple[int, int | None], ...] = (
+        (1, msg.session_state),
+        (2, msg.quality),
+        (3, msg.send_period_ms),
+        (4, msg.receive_multiplier),
+    )
+    for no, n in uints:
+        if n is not None:
+            ci += _uint_field(no, int(n))
     if ci:
         out += _msg_field(4, ci)
     ipo = b""
@@ -272,8 +285,9 @@ def _fields(buf: bytes, i: int, end: int, what: str):
         elif wt == 2:
             n, i = _read_varint(buf, i, end, what)
             if i + n > end:
-                raise FRIDecodeError(f"truncated field {no} of {n} bytes in {what} at byte {i} "
-                                     f"({end - i} left)")
+                raise FRIDecodeError(
+                    f"truncated field {no} of {n} bytes in {what} at byte {i} ({end - i} left)"
+                )
             yield no, wt, n, i, i + n
             i += n
         elif wt == 5:
@@ -282,8 +296,7 @@ def _fields(buf: bytes, i: int, end: int, what: str):
             yield no, wt, i, i, i + 4
             i += 4
         else:
-            raise FRIDecodeError(f"unsupported wire type {wt} (field {no}) in {what} "
-                                 f"at byte {i}")
+            raise FRIDecodeError(f"unsupported wire type {wt} (field {no}) in {what} at byte {i}")
 
 
 def _expect(wt: int, want: int, no: int, what: str) -> bool:
@@ -346,8 +359,9 @@ def _top(data: bytes, expected_id: int, what: str):
     if header is None:
         raise FRIDecodeError(f"{what} without a header ({len(buf)} bytes)")
     if header.message_id != expected_id:
-        raise FRIDecodeError(f"{what}: message identifier 0x{header.message_id:x}, expected "
-                             f"0x{expected_id:x}")
+        raise FRIDecodeError(
+            f"{what}: message identifier 0x{header.message_id:x}, expected 0x{expected_id:x}"
+        )
     return buf, header, fields
 
 
