@@ -1,0 +1,377 @@
+"""`ammt master`, `slave`, `status`, `link`, `standins` and `demo`: the services over Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
+
+from bridge.app.cli.common import add_zenoh_args, default_out
+from bridge.control.params import Scheme
+from bridge.control.tasks import TASKS
+from bridge.wire.config import ConfigError
+from sim_backends.environments import ENVIRONMENTS
+
+if TYPE_CHECKING:
+    from zenoh import ReplyError
+
+    from bridge.app.cli.common import Subparsers
+
+
+def driver_default(cls: type, name: str) -> Any:
+    """The default of parameter `name` of a driver's constructor: the CLI takes the drivers'
+    defaults from the drivers themselves instead of repeating them."""
+    return inspect.signature(cls).parameters[name].default
+
+
+def _service_overrides(args: argparse.Namespace, role: str) -> dict[str, dict]:
+    o: dict[str, dict] = {role: {}, "transport": {}, "link": {}, "control": {}, "sim": {}}
+    if args.rate_hz is not None:
+        o[role]["rate_hz"] = args.rate_hz
+    if args.duration is not None:
+        o[role]["duration_s"] = args.duration
+    if role == "master" and args.wait_peer is not None:
+        o[role]["wait_peer_s"] = args.wait_peer
+    for key in ("pair", "mode"):
+        if getattr(args, key) is not None:
+            o["transport"][key] = getattr(args, key)
+    if args.listen:
+        o["transport"]["listen"] = list(args.listen)
+    if args.connect:
+        o["transport"]["connect"] = list(args.connect)
+    if args.delay_ms is not None:
+        o["link"]["delay_ms"] = args.delay_ms
+    if args.scheme is not None:
+        o["control"]["scheme"] = args.scheme
+    for key in ("task", "seed", "env"):
+        if getattr(args, key, None) is not None:
+            o["sim"][key] = getattr(args, key)
+    return {k: v for k, v in o.items() if v}
+
+
+def cmd_service(args: argparse.Namespace) -> int:
+    """ammt master / ammt slave."""
+    from bridge.app import registry
+    from bridge.net.transport import TransportError
+    from bridge.services.common import setup_logging, stop_on_signals, write_json
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+    from devices.interfaces import DeviceError
+
+    role = args.command
+    kind = MasterServiceConfig if role == "master" else SlaveServiceConfig
+    cfg = registry.load_config(kind, args.config, _service_overrides(args, role))
+    log = setup_logging(role, args.verbose)
+    stop = stop_on_signals()
+    out = Path(args.out) if args.out else None
+    if role == "master":
+        from bridge.services.master import MasterService
+    else:
+        from bridge.services.slave import SlaveService
+    from bridge.services.common import default_log_path
+
+    log_path = None if args.no_log else Path(args.log) if args.log else default_log_path(role)
+    ctx = registry.sim_context(cfg)
+    service: MasterService | SlaveService
+    if role == "master":
+        service = MasterService(cfg, lambda: registry.make_haptic(cfg.device, ctx), out, log_path)
+    else:
+        service = SlaveService(
+            cfg, lambda: registry.make_robot_and_sensor(cfg.robot, cfg.sensor, ctx), out, log_path
+        )
+    if log_path is not None:
+        log.info("recording to %s", log_path)
+    try:
+        summary = service.run(stop)
+    except (TransportError, DeviceError, OSError) as e:
+        print(f"ammt {role}: {e}", file=sys.stderr)
+        if out is not None:
+            try:
+                write_json(out / "error.json", {"error": str(e)})
+            except OSError:
+                pass  # the output folder itself is what failed
+        return 1
+    log.info("stopped cleanly: %s", json.dumps(summary.get("metrics", {})) or "")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from bridge.app.demo import run_demo
+
+    out = Path(args.out) if args.out else default_out("demo")
+    say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+    rc, summary = run_demo(
+        out,
+        scheme=args.scheme,
+        delay_ms=args.delay_ms,
+        task=args.task,
+        duration_s=args.duration,
+        seed=args.seed,
+        master_rate_hz=args.master_rate,
+        master_config=args.master_config,
+        slave_config=args.slave_config,
+        say=say,
+    )
+    if args.json:
+        print(json.dumps(summary))
+    elif summary:
+        for k, v in summary.items():
+            print(f"  {k:24s} {v}")
+        print(f"logs and series in {out}", file=sys.stderr)
+    return rc
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    """ammt status / ammt link: ask a running service over Zenoh."""
+    from bridge.net.transport import TransportConfig, TransportError, open_session, parse_link_query
+
+    try:
+        tc = TransportConfig(pair=args.pair, connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    what = "status" if args.command == "status" else "link"
+    params = ""
+    if what == "link" and args.settings:
+        try:
+            parse_link_query(";".join(args.settings), None)  # fail here, not in the service
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        params = "?" + ";".join(args.settings)
+    key = f"ammt/{args.pair}/{args.role}/{what}{params}"
+    try:
+        session = open_session(tc)
+    except TransportError as e:
+        print(f"ammt {what}: {e}", file=sys.stderr)
+        return 1
+    try:
+        for r in session.get(key, timeout=args.timeout):
+            if r.ok is not None:
+                print(json.dumps(json.loads(r.ok.payload.to_bytes()), indent=2))
+                return 0
+            err = cast("ReplyError", r.err)  # a reply is either ok or an error
+            print(
+                f"ammt {what}: {json.loads(err.payload.to_bytes()).get('error')}", file=sys.stderr
+            )
+            return 2
+    finally:
+        session.close()
+    print(f"ammt {what}: no {args.role} answered on {key.split('?')[0]}", file=sys.stderr)
+    return 1
+
+
+def cmd_standins(args: argparse.Namespace) -> int:
+    from bridge.app.registry import load_config
+    from bridge.services.common import setup_logging, stop_on_signals
+    from bridge.services.config import SlaveServiceConfig
+    from devices.fri.driver import DEFAULT_PORT as FRI_PORT
+    from devices.fri.driver import FRIRobot
+    from devices.netft import RDT_PORT, NetFTSensor
+    from sim_backends.standins.runner import SlaveStandins
+
+    overrides = {
+        "sim": {
+            k: getattr(args, k) for k in ("env", "task", "seed") if getattr(args, k) is not None
+        }
+    }
+    cfg = load_config(SlaveServiceConfig, args.config, overrides)
+    log = setup_logging("standins")
+    ro, so, st = cfg.robot.options, cfg.sensor.options, cfg.standins
+    if cfg.robot.driver != "fri" or cfg.sensor.driver != "netft":
+        raise ConfigError(
+            f'{args.config}: the stand-ins are for [robot] driver = "fri" and '
+            f'[sensor] driver = "netft" (got {cfg.robot.driver}, '
+            f"{cfg.sensor.driver})"
+        )
+    stop = stop_on_signals()
+    # what the slave's fri and netft drivers will use: the table's values, else the drivers'
+    fri_port = ro.get("port", FRI_PORT)
+    try:
+        send_period_ms = int(
+            st.get("send_period_ms", driver_default(SlaveStandins, "send_period_ms"))
+        )
+        hw = SlaveStandins(
+            env=cfg.sim.env,
+            task=cfg.sim.task,
+            seed=cfg.sim.seed,
+            fri_port=fri_port,
+            netft_port=so.get("port", RDT_PORT),
+            send_period_ms=send_period_ms,
+            model=ro.get("model", driver_default(FRIRobot, "model")),
+            tool=ro.get("tool", driver_default(FRIRobot, "tool")),
+            origin=ro.get("origin", driver_default(FRIRobot, "origin")),
+            counts_per_force=so.get(
+                "counts_per_force", driver_default(NetFTSensor, "counts_per_force")
+            ),
+            noise_std=float(st.get("noise_std", driver_default(SlaveStandins, "noise_std"))),
+        )
+        hw.start()
+    except (OSError, ValueError) as e:
+        print(f"ammt standins: {e}", file=sys.stderr)
+        return 1
+    try:
+        p = hw.tool_world()
+        log.info(
+            "ready: FRI controller sending to 127.0.0.1:%d every %d ms, Net F/T on "
+            "127.0.0.1:%d, %s object; tool at (%.4f, %.4f, %.4f) m",
+            fri_port,
+            send_period_ms,
+            hw.netft.port,
+            cfg.sim.env,
+            *p,
+        )
+        while not stop.is_set():
+            stop.wait(0.2)
+    finally:
+        hw.close()
+    log.info("stopped")
+    return 0
+
+
+def _add_service_parser(sub: Subparsers, role: str) -> None:
+    other = "slave" if role == "master" else "master"
+    desc = {
+        "master": "Run the master service: the haptic loop (1 kHz by default, up to 4 kHz) "
+        "rendering the configured scheme's force model, sending its state to the "
+        "slave over Zenoh. With the simulated device a virtual operator does the "
+        "task and the service stops when it is done.",
+        "slave": "Run the slave service: the robot's control loop (450 Hz by default) with "
+        "stiffness estimation, the mode switch and force control, sending its state "
+        "to the master over Zenoh. Runs until SIGINT or SIGTERM.",
+    }[role]
+    p = sub.add_parser(
+        role,
+        help=f"run the {role} service",
+        description=desc
+        + (
+            f" Config: TOML (configs/{role}.toml shows every key); flags override it. "
+            "Exit 0 on a clean stop, 1 on a device or transport failure, 2 on a bad config."
+        ),
+    )
+    p.add_argument("-c", "--config", help=f"TOML config (see configs/{role}.toml)")
+    p.add_argument("--pair", help="pair name: keys under ammt/<pair>/ (default demo)")
+    add_zenoh_args(p, f"Zenoh endpoint of the {other} or a router (repeatable)")
+    p.add_argument(
+        "--scheme",
+        choices=[m.value for m in Scheme],
+        help="control scheme; must match the other side's",
+    )
+    p.add_argument(
+        "--delay-ms",
+        dest="delay_ms",
+        type=float,
+        help=f"link shim delay on this side's egress ({role} to {other}), ms",
+    )
+    p.add_argument("--rate-hz", dest="rate_hz", type=float, help="loop rate")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--task", choices=list(TASKS), help="simulated task (sim drivers)")
+    p.add_argument("--seed", type=int, help="simulated subject / sensor noise (sim drivers)")
+    if role == "slave":
+        p.add_argument("--env", choices=list(ENVIRONMENTS), help="simulated object")
+    else:
+        p.add_argument(
+            "--wait-peer",
+            dest="wait_peer",
+            type=float,
+            help="seconds to wait for the slave at start (default 10)",
+        )
+    p.add_argument("--out", help="write series.csv and summary.json here at exit")
+    p.add_argument("--log", help=f"MCAP log of every exchange (default runs/{role}-<time>.mcap)")
+    p.add_argument("--no-log", action="store_true", help="do not record")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=cmd_service)
+
+
+def _add_query_parsers(sub: Subparsers) -> None:
+    for name, helptext in (
+        ("status", "print a running service's status (JSON)"),
+        ("link", "show or change a running service's egress link shim"),
+    ):
+        q = sub.add_parser(
+            name,
+            help=helptext,
+            description=helptext + ". Settings are "
+            "KEY=VALUE: delay_ms, jitter_ms, jitter_dist, jitter_corr, loss, "
+            "loss_corr, duplicate, reorder, rate_kbps."
+            if name == "link"
+            else helptext + ".",
+        )
+        q.add_argument("role", choices=["master", "slave"])
+        if name == "link":
+            q.add_argument("settings", nargs="*", metavar="KEY=VALUE")
+        q.add_argument("--pair", default="demo")
+        q.add_argument(
+            "--connect",
+            action="append",
+            metavar="ENDPOINT",
+            help="a Zenoh endpoint of the pair (default tcp/127.0.0.1:7447)",
+        )
+        q.add_argument("--timeout", type=float, default=2.0)
+        q.set_defaults(func=cmd_query)
+
+
+def add_parsers(sub: Subparsers) -> None:
+    """ammt master, slave, status, link."""
+    _add_service_parser(sub, "master")
+    _add_service_parser(sub, "slave")
+    _add_query_parsers(sub)
+
+
+def add_demo_parsers(sub: Subparsers) -> None:
+    """ammt standins, demo (registered after the log and devices commands, where `ammt
+    --help` has always listed them)."""
+    si = sub.add_parser(
+        "standins",
+        help="FRI and Net F/T stand-ins for a slave config's real drivers",
+        description="Run a simulated KUKA controller (FRI, UDP) and a simulated ATI Net F/T "
+        "(RDT, UDP) on 127.0.0.1, sharing one simulated object, for a slave config "
+        "whose [robot] is fri and [sensor] is netft (configs/slave-sim-fri.toml). "
+        "Ports, model, tool and origin come from those tables; the object from "
+        "[sim]. Runs until SIGINT.",
+    )
+    si.add_argument("-c", "--config", required=True, help="the slave's TOML config")
+    si.add_argument("--env", choices=list(ENVIRONMENTS))
+    si.add_argument("--task", choices=list(TASKS))
+    si.add_argument("--seed", type=int)
+    si.set_defaults(func=cmd_standins)
+
+    d = sub.add_parser(
+        "demo",
+        help="master and slave as two processes over Zenoh on loopback",
+        description="The main job: start `ammt slave` and `ammt master` as two processes with "
+        "the simulated drivers on 127.0.0.1 (a free port, a fresh pair name), a "
+        "one-way delay on each side's link shim, the virtual operator doing the "
+        "task; then print a summary (stability, e_em, e_te, force jumps, measured "
+        "delays, loop timing, rejects, watchdog events). Exit 0 when both "
+        "services ran and stopped cleanly.",
+    )
+    d.add_argument("--scheme", choices=[m.value for m in Scheme], default="adaptive")
+    d.add_argument(
+        "--delay-ms",
+        dest="delay_ms",
+        type=float,
+        default=50.0,
+        help="one-way delay each direction, ms (default 50)",
+    )
+    d.add_argument("--task", choices=list(TASKS), default="press")
+    d.add_argument(
+        "--duration",
+        type=float,
+        default=20.0,
+        help="longest the master runs, s; it stops earlier when the operator is "
+        "done (the press takes about 12 s) (default 20)",
+    )
+    d.add_argument("--seed", type=int, default=0, help="virtual subject (default 0)")
+    d.add_argument(
+        "--master-rate",
+        dest="master_rate",
+        type=float,
+        default=1000.0,
+        help="master loop rate, Hz (default 1000, up to 4000)",
+    )
+    d.add_argument("--master-config", help="TOML config for the master (flags still apply)")
+    d.add_argument("--slave-config", help="TOML config for the slave (flags still apply)")
+    d.add_argument("--out", help="logs, series and summaries (default runs/demo-<time>)")
+    d.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    d.set_defaults(func=cmd_demo)

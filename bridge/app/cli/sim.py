@@ -1,0 +1,224 @@
+"""`ammt sim` and `ammt experiment`: the lockstep simulator from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from bridge.app.cli.common import default_out
+from bridge.control.params import ControlParams, Scheme
+from bridge.control.tasks import TASKS
+from bridge.sim import SimConfig, simulate
+from bridge.sim.output import plot_run, write_csv, write_summary
+from bridge.wire.config import ConfigError, build, load_toml
+from sim_backends.environments import ENVIRONMENTS
+from sim_backends.operator import Subject
+
+if TYPE_CHECKING:
+    from bridge.app.cli.common import Subparsers
+
+
+def _sim_config(args: argparse.Namespace, flags: dict[str, str]) -> SimConfig:
+    """SimConfig from the optional TOML file (-c) with the given flags overriding [sim]."""
+    table: dict = {}
+    control: dict = {}
+    subject: dict = {}
+    if args.config:
+        doc = load_toml(args.config)
+        unknown = set(doc) - {"sim", "control", "subject"}
+        if unknown:
+            raise ConfigError(
+                f"{args.config}: unknown table(s) {', '.join(sorted(unknown))}; "
+                "allowed: sim, control, subject"
+            )
+        table = dict(doc.get("sim", {}))
+        control = dict(doc.get("control", {}))
+        subject = dict(doc.get("subject", {}))
+    for key, flag in flags.items():
+        v = getattr(args, flag, None)
+        if v is not None:
+            table[key] = v
+    where = str(args.config or "options")
+    params = build(
+        ControlParams, {"scheme": table.get("scheme", "adaptive"), **control}, f"{where} [control]"
+    )
+    sim = build(
+        SimConfig,
+        table,
+        f"{where} [sim]",
+        skip=("params", "subject", "subject_overrides", "environment"),
+    )
+    sim.params = params
+    if subject:
+        build(Subject, subject, f"{where} [subject]")  # validates names, types, values
+        sim.subject_overrides = subject
+    return sim
+
+
+SIM_FLAGS = {
+    "scheme": "scheme",
+    "task": "task",
+    "env": "env",
+    "delay_ms": "delay_ms",
+    "duration_s": "duration",
+    "seed": "seed",
+}
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    cfg = _sim_config(args, SIM_FLAGS)
+    if not args.json:
+        print(
+            f"simulating {cfg.scheme.value} / {cfg.task} / {cfg.env}, "
+            f"{cfg.delay_ms:g} ms one way, {cfg.duration_s:g} s, seed {cfg.seed} ...",
+            file=sys.stderr,
+        )
+    out = Path(args.out) if args.out else default_out("sim")
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = None if args.no_log else Path(args.log) if args.log else out / "run.mcap"
+    result = simulate(cfg, log_path=log_path)
+    write_csv(result, out / "series.csv")
+    write_summary(result, out / "summary.json")
+    if not args.no_plot:
+        try:
+            plot_run(result, out / "figure.png")
+        except ImportError:
+            print(
+                "ammt: matplotlib is not installed, no figure written (pip install 'ammt[plot]')",
+                file=sys.stderr,
+            )
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for k, v in summary.items():
+            print(f"  {k:22s} {v}")
+        print(
+            f"wrote {out}/series.csv, summary.json"
+            + ("" if args.no_plot else ", figure.png")
+            + (f", {log_path}" if log_path else ""),
+            file=sys.stderr,
+        )
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from bridge.app.experiments import CONTACT_DELAYS_MS, run_contact
+
+    out = Path(args.out) if args.out else default_out("contact")
+    delays: tuple[float, ...] = CONTACT_DELAYS_MS
+    if args.delays:
+        try:
+            delays = tuple(float(x) for x in args.delays.split(","))
+        except ValueError:
+            raise ConfigError(f"--delays {args.delays!r}: expected numbers like 0,50,250") from None
+    if args.subjects < 1:
+        raise ConfigError(f"--subjects {args.subjects}: must be at least 1")
+    base = _sim_config(args, {"env": "env", "seed": "seed"})
+    schemes = tuple(Scheme)
+    if args.schemes:
+        names = [x.strip() for x in args.schemes.split(",")]
+        bad = [x for x in names if x not in {m.value for m in Scheme}]
+        if bad:
+            raise ConfigError(
+                f"--schemes: unknown {', '.join(bad)}; allowed: "
+                + ", ".join(m.value for m in Scheme)
+            )
+        schemes = tuple(Scheme(x) for x in names)
+    rows = run_contact(
+        out, base, delays=delays, schemes=schemes, subjects=args.subjects, plots=not args.no_plot
+    )
+    print((out / "results.md").read_text())
+    print(f"wrote {out}/results.md, results.json ({len(rows)} runs)", file=sys.stderr)
+    return 0
+
+
+def add_parsers(sub: Subparsers) -> None:
+    """ammt sim, ammt experiment contact."""
+    s = sub.add_parser(
+        "sim",
+        help="simulate one teleoperation session in virtual time",
+        description="Run one session in the lockstep simulator (master 4 kHz, slave 450 Hz, "
+        "a constant one-way delay each direction) and write series.csv, "
+        "summary.json and figure.png (panels like the paper's Figs. 8-14) into "
+        "--out. The same seed gives the same result, bit for bit.",
+    )
+    s.add_argument(
+        "-c",
+        "--config",
+        help="TOML file with [sim], [control], [subject] tables "
+        "(see configs/sim.toml); flags override it",
+    )
+    s.add_argument(
+        "--scheme",
+        choices=[m.value for m in Scheme],
+        help="adaptive: the paper's method; mmt: previous MMT (fixed reference, "
+        "RLS); mmt-fmu: with force-update limit; direct: force reflection "
+        "(default adaptive)",
+    )
+    s.add_argument(
+        "--task",
+        choices=list(TASKS),
+        help="press: 4 N held 5 s (Sec. V); slide: "
+        "across a 200 mm box at 4 N (Sec. VI-A) (default press)",
+    )
+    s.add_argument(
+        "--env", choices=list(ENVIRONMENTS), help="the object (default quadratic, eq. (36))"
+    )
+    s.add_argument(
+        "--delay-ms",
+        dest="delay_ms",
+        type=float,
+        help="one-way delay in each direction, ms (default 50)",
+    )
+    s.add_argument(
+        "--duration", type=float, help="seconds of virtual time (default: press 14, slide 18)"
+    )
+    s.add_argument("--seed", type=int, help="virtual subject and sensor noise (default 0)")
+    s.add_argument("--out", help="output directory (default runs/sim-<time>)")
+    s.add_argument(
+        "--json",
+        action="store_true",
+        help="print the summary as one JSON object on stdout, nothing else",
+    )
+    s.add_argument("--no-plot", action="store_true", help="skip figure.png")
+    s.add_argument("--log", help="MCAP log of every exchange (default <out>/run.mcap)")
+    s.add_argument("--no-log", action="store_true", help="do not write the MCAP log")
+    s.set_defaults(func=cmd_sim)
+
+    e = sub.add_parser(
+        "experiment",
+        help="reproduce one of the paper's experiments",
+        description="Reproduce an experiment of the paper in the simulator.",
+    )
+    esub = e.add_subparsers(dest="experiment", metavar="NAME", required=True)
+    c = esub.add_parser(
+        "contact",
+        help="Sec. V: every scheme at 0, 50, 250 ms on the quadratic object",
+        description="The contact experiment of Sec. V: press to 4 N and hold, for the four "
+        "schemes at 0, 50 and 250 ms one-way delay on the quadratic object. "
+        "Writes results.md (a table), results.json, and a CSV and figure per run.",
+    )
+    c.add_argument("--out", help="output directory (default runs/contact-<time>)")
+    c.add_argument(
+        "-c",
+        "--config",
+        help="TOML file: [control] and [subject] apply to every "
+        "run ([subject] keys fix those fields of every drawn subject)",
+    )
+    c.add_argument("--seed", type=int, help="first virtual subject (default 0)")
+    c.add_argument(
+        "--subjects",
+        type=int,
+        default=1,
+        help="virtual subjects (seeds seed .. seed+N-1); with N > 1 the table "
+        "counts stable runs and gives medians (default 1)",
+    )
+    c.add_argument("--env", choices=list(ENVIRONMENTS), help="the object (default quadratic)")
+    c.add_argument("--delays", help="comma-separated one-way delays in ms (default 0,50,250)")
+    c.add_argument("--schemes", help="comma-separated schemes (default: all four)")
+    c.add_argument("--no-plot", action="store_true", help="skip the figures")
+    c.set_defaults(func=cmd_experiment)
