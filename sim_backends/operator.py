@@ -117,6 +117,8 @@ class SimOperator:
                 self.hold_until_ns = t_ns + int(s.hold_s * NS_PER_S)
                 self.settle_until_ns = t_ns + NS_PER_S
             elif ph is Phase.HOLD:
+                # both set on entering HOLD
+                assert self.settle_until_ns is not None and self.hold_until_ns is not None
                 if task.slide_to is not None:
                     if t_ns >= self.settle_until_ns:
                         self.phase = Phase.SLIDE
@@ -124,6 +126,7 @@ class SimOperator:
                     self.phase = Phase.RELEASE
             elif ph is Phase.SLIDE:
                 x += s.v_slide * dt
+                assert task.slide_to is not None  # only a slide task enters SLIDE
                 if p_m[0] >= task.slide_to:
                     self.phase = Phase.RELEASE
         elif ph is Phase.RELEASE:

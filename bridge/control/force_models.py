@@ -2,18 +2,34 @@
 
 All models share one small interface (`ForceModel`): `on_update` applies a stiffness
 estimate received at master position x_m, `force(x_m)` evaluates the model spring (eq. (6)
-form, not clamped), `reset` forgets the contact. The master controller applies the
-unilateral clamp (a contact only pushes) and, for FMU, the rate limit `rate_limit`.
+form, not clamped), `reset` forgets the contact; two class flags say how the master applies
+the slave's messages to it. The master controller applies the unilateral clamp (a contact
+only pushes) and, for FMU, the rate limit `rate_limit`.
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 
 class ForceModel(Protocol):
+    per_message: ClassVar[bool]
+    """True: the model renders what each slave message carries (no contact model): every
+    message updates it, and the master never resets it."""
+    forgets_contact: ClassVar[bool]
+    """True: the model describes one contact: it is reset when the slave leaves contact and
+    when a new contact episode starts. False: the surface persists after the contact."""
     active: bool
     """True once the model has a stiffness to render."""
+    k: float
+    """The rendered stiffness k_md (N/m); 0 before the first update."""
+    updates: int
+    """Updates applied since the last reset."""
+
+    @property
+    def x_ref(self) -> float:
+        """The reference point x*_md: where the current spring is at rest (m)."""
+        ...
 
     def on_update(self, k: float, x_m: float, x_contact: float, f_e: float) -> None:
         """Apply a new estimate k (N/m) received while the master is at x_m."""
@@ -39,6 +55,8 @@ class AdaptiveSpring:
     """
 
     __slots__ = ("k", "x_th", "f_th", "active", "updates")
+    per_message: ClassVar[bool] = False
+    forgets_contact: ClassVar[bool] = True
 
     def __init__(self) -> None:
         self.reset()
@@ -80,6 +98,8 @@ class FixedReferenceSpring:
     """
 
     __slots__ = ("k", "x_ref", "active", "updates")
+    per_message: ClassVar[bool] = False
+    forgets_contact: ClassVar[bool] = False
 
     def __init__(self) -> None:
         self.reset()
@@ -106,6 +126,8 @@ class DirectReflection:
     """Classic direct force reflection: no model, the master renders the delayed f_e."""
 
     __slots__ = ("f_e", "active", "updates", "k")
+    per_message: ClassVar[bool] = True
+    forgets_contact: ClassVar[bool] = False
 
     def __init__(self) -> None:
         self.reset()

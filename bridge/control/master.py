@@ -8,7 +8,7 @@ keep their surface after contact (classic MMT renders a known surface locally).
 
 from __future__ import annotations
 
-from enum import IntEnum
+from enum import Enum, IntEnum
 
 from bridge.control.force_models import (
     AdaptiveSpring,
@@ -19,6 +19,13 @@ from bridge.control.force_models import (
 )
 from bridge.control.params import ControlParams, Scheme
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
+
+
+class ModelChange(Enum):
+    UPDATE = "update"
+    """A new stiffness (a model update, eq. (7)-(8))."""
+    RESET = "reset"
+    """The model forgot its contact (the slave left it, or restarted)."""
 
 
 class MasterMode(IntEnum):
@@ -75,25 +82,25 @@ class MasterController:
             f = rate_limit(self.f_m, f, self.fmu_step)
         return f
 
-    def _apply(self, msg: SlaveToMaster, x_m: float) -> str | None:
-        """Apply one slave message to the model: "update", "reset" or None (no change)."""
+    def _apply(self, msg: SlaveToMaster, x_m: float) -> ModelChange | None:
+        """Apply one slave message to the model; what it changed, if anything."""
         m = self.model
-        if isinstance(m, DirectReflection):
+        if m.per_message:
             m.on_update(msg.k, x_m, msg.x_contact, msg.f_e)
-            return "update"
+            return ModelChange.UPDATE
         if not msg.contact:
-            if isinstance(m, AdaptiveSpring) and m.active:
+            if m.forgets_contact and m.active:
                 m.reset()
-                return "reset"
+                return ModelChange.RESET
             return None
         key = (msg.episode, msg.segment)
         if key == self.applied or msg.segment < 1:
             return None
-        if isinstance(m, AdaptiveSpring) and msg.episode != self.applied[0]:
+        if m.forgets_contact and msg.episode != self.applied[0]:
             m.reset()
         self.applied = key
         m.on_update(msg.k, x_m, msg.x_contact, msg.f_e)
-        return "update"
+        return ModelChange.UPDATE
 
     def step(self, p_m: Vec3, v_m: Vec3, msg: SlaveToMaster | None) -> Vec3:
         """Inputs: device position and velocity, the latest slave message (or None).
@@ -110,7 +117,7 @@ class MasterController:
                 self.peer_boot = msg.boot
                 self.last_seq = -1
                 self.applied = (-1, -1)
-                if self.model.active and not isinstance(self.model, DirectReflection):
+                if self.model.active and not self.model.per_message:
                     before = self.model.force(x_m)
                     self.model.reset()
                     self.reset_jump = -self._render(before)
@@ -122,7 +129,7 @@ class MasterController:
                 change = self._apply(msg, x_m)
                 if change is not None:
                     d = self._render(self.model.force(x_m)) - self._render(before)
-                    if change == "update":
+                    if change is ModelChange.UPDATE:
                         self.jump = d
                     else:
                         self.reset_jump = d

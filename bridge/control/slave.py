@@ -152,6 +152,7 @@ class SlaveController:
                 self._leave_contact(SlaveMode.FREE)
                 return master.x_m
             else:
+                assert self.x_hold is not None  # set on entering HOLD_CONTACT
                 return self.x_hold
         if self.mode is SlaveMode.FORCE:
             k = self.seg.step(x_s, f_e)
@@ -167,6 +168,7 @@ class SlaveController:
         if x_sd >= x_s - p.reach_tol:
             self.mode = SlaveMode.FREE
             return master.x_m
+        assert self.x_hold is not None  # set on entering HOLD_RELEASE
         return self.x_hold
 
     def _new_k(self, k: float) -> None:

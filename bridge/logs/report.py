@@ -12,7 +12,7 @@ import numpy as np
 
 from bridge.control.metrics import compute_metrics
 from bridge.logs.reader import iter_ticks, read_log
-from bridge.logs.session import WIRE_TOPICS
+from bridge.wire.messages import SlaveToMaster
 
 
 def _series(path: str | Path) -> tuple[dict, dict, dict]:
@@ -41,7 +41,7 @@ def _series(path: str | Path) -> tuple[dict, dict, dict]:
     delays = {}
     offset = int(meta.get("clock", {}).get("monotonic_to_unix_offset_ns", 0))
     if rx:
-        dec = [WIRE_TOPICS["/s2m/state"].from_wire(m.data) for m in rx]
+        dec = [SlaveToMaster.from_wire(m.data) for m in rx]
         ts = np.array([d.t_send_ns for d in dec], dtype=np.int64)
         order = np.argsort(ts)
         fe = np.array([d.f_e for d in dec])

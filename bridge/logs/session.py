@@ -2,7 +2,7 @@
 
 Topics (channel metadata says `role` and `direction`: tx = sent, rx = received, bus = seen
 by `ammt record`):
-  /m2s/state, /s2m/state, /s2m/telemetry   wire bytes (msgpack arrays, `bridge.messages`)
+  /m2s/state, /s2m/state, /s2m/telemetry   wire bytes (msgpack arrays, `bridge.wire.messages`)
   /rejected                                received bytes that failed validation (metadata
                                            of each channel: the key); raw, encoding ""
   /master/tick, /slave/tick                one record per control period: the controller's
@@ -14,26 +14,31 @@ config as JSON), "link" (egress link settings).
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import typing
 
 import msgpack
 
+from bridge.control.station import TICK_RECORDS, MasterTick, SlaveTick
 from bridge.logs.writer import ChannelSpec, Recorder, _array_schema, wire_schema
-from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster
+from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster, Vec3, WireMessage
 
-WIRE_TOPICS = {"/m2s/state": MasterToSlave, "/s2m/state": SlaveToMaster,
-               "/s2m/telemetry": SlaveTelemetry}
+WIRE_TOPICS: dict[str, type[WireMessage]] = {
+    "/m2s/state": MasterToSlave, "/s2m/state": SlaveToMaster, "/s2m/telemetry": SlaveTelemetry}
 KEY_SUFFIX = {"/m2s/state": "m2s/state", "/s2m/state": "s2m/state",
               "/s2m/telemetry": "s2m/telemetry"}
 
-MASTER_TICK = (("t_ns", "int"), ("p_m", "vec3"), ("v_m", "vec3"), ("taken_seq", "int"),
-               ("taken_boot", "int"), ("scale", "float"), ("f_m", "float"), ("f_md", "float"),
-               ("jump", "float"), ("mode", "int"), ("phase", "int"), ("window", "bool"),
-               ("k_md", "float"), ("x_ref", "float"), ("E_m", "float"))
-SLAVE_TICK = (("t_ns", "int"), ("p_s", "vec3"), ("f_e", "float"), ("taken_seq", "int"),
-              ("taken_boot", "int"), ("holding", "bool"), ("x_sd", "vec3"), ("mode", "int"),
-              ("k", "float"), ("segment", "int"), ("f_e_true", "float"))
-TICKS = {"/master/tick": MASTER_TICK, "/slave/tick": SLAVE_TICK}
+def record_fields(cls: type) -> tuple[tuple[str, str], ...]:
+    """(name, kind) of every field of a tick record dataclass, kind one of int, float, bool,
+    vec3: what its MCAP schema and readers are generated from."""
+    hints = typing.get_type_hints(cls)
+    kinds = {int: "int", float: "float", bool: "bool", Vec3: "vec3"}
+    return tuple((f.name, kinds[hints[f.name]]) for f in dataclasses.fields(cls))
+
+
+TICKS = {topic: record_fields(cls) for topic, cls in TICK_RECORDS.items()}
+"""Each tick channel's fields, from `bridge.control.station`'s records."""
 
 
 def tick_schema(topic: str) -> tuple[str, bytes]:
@@ -60,10 +65,11 @@ def jsonable(obj):
     return obj
 
 
-def control_metadata(rec: Recorder, role: str, params, dt: float, boot: int) -> None:
-    """What `--resim` needs to rebuild a role's controller."""
+def control_metadata(rec: Recorder, role: str, params, dt: float, boot: int,
+                     send_every: int = 1) -> None:
+    """What `--resim` needs to rebuild a role's station (`bridge.control.station`)."""
     rec.metadata(f"control.{role}", {"params": json.dumps(jsonable(params)), "dt": repr(dt),
-                                     "boot": str(boot)})
+                                     "boot": str(boot), "send_every": str(send_every)})
 
 
 class SessionLog:
@@ -107,11 +113,13 @@ class SessionLog:
                 self.rx(topic, now, data, msg, role)
         return tap
 
-    def tick(self, topic: str, t_ns: int, values: tuple) -> None:
+    def tick(self, topic: str, record: MasterTick | SlaveTick) -> None:
+        """One tick record (`bridge.control.station`) on `topic`, at its own time."""
         key = (topic, "tick")
         if key not in self._ch:
             name, schema = tick_schema(topic)
             self._ch[key] = self.rec.channel(ChannelSpec(
                 topic, name, schema, metadata={"role": topic.split("/")[1],
                                                "direction": "local"}))
-        self.rec.write(self._ch[key], t_ns, msgpack.packb(values), t_ns, 0)
+        t_ns = record.t_ns
+        self.rec.write(self._ch[key], t_ns, msgpack.packb(record.row()), t_ns, 0)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
 import msgpack
 
@@ -92,8 +94,8 @@ def _object_schema(title: str, fields) -> bytes:
                        "properties": {n: types[k] for n, k in fields}}).encode()
 
 
-def _as_object(fields, values) -> dict:
-    out = {}
+def _as_object(fields: Iterable[tuple[str, str]], values: Sequence[Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
     for (name, kind), v in zip(fields, values, strict=True):
         if kind == "vec3":
             out[name] = {"x": v[0], "y": v[1], "z": v[2]}

@@ -22,27 +22,29 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
 from bridge import __version__
+from bridge.wire.messages import WireMessage
 
 log = logging.getLogger("ammt.recorder")
 
 
 def _array_schema(title: str, fields: list[tuple[str, str]]) -> bytes:
-    types = {"int": {"type": "integer"}, "float": {"type": "number"},
-             "bool": {"type": "boolean"},
-             "vec3": {"type": "array", "items": {"type": "number"}, "minItems": 3,
-                      "maxItems": 3}}
-    items = [{"title": "schema_version", "type": "integer"}, {"title": "tag", "type": "integer"}]
+    types: dict[str, dict[str, Any]] = {
+        "int": {"type": "integer"}, "float": {"type": "number"}, "bool": {"type": "boolean"},
+        "vec3": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}}
+    items: list[dict[str, Any]] = [{"title": "schema_version", "type": "integer"},
+                                   {"title": "tag", "type": "integer"}]
     items += [{"title": name, **types[kind]} for name, kind in fields]
     return json.dumps({"title": title, "type": "array", "prefixItems": items,
                        "items": False}).encode()
 
 
-def wire_schema(cls) -> tuple[str, bytes]:
-    """The jsonschema of a wire message class (`bridge.messages`)."""
+def wire_schema(cls: type[WireMessage]) -> tuple[str, bytes]:
+    """The jsonschema of a wire message class (`bridge.wire.messages`)."""
     return (f"ammt.{cls.__name__}",
             _array_schema(cls.__name__, [(n, k) for n, k, _, _ in cls.SPEC]))
 
@@ -54,7 +56,7 @@ class ChannelSpec:
     schema: bytes
     encoding: str = "msgpack"
     schema_encoding: str = "jsonschema"
-    metadata: dict | None = None
+    metadata: dict[str, str] | None = None
 
 
 _STOP = object()
@@ -72,7 +74,7 @@ class Recorder:
         self.flush_s = flush_s
         self.clock_offset_ns = (time.time_ns() - time.monotonic_ns() if clock_offset_ns is None
                                 else clock_offset_ns)
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._channels: dict[str, int] = {}
         self.written = 0
@@ -106,7 +108,7 @@ class Recorder:
         if self.error is None:  # a dead writer would let the queue grow without bound
             self._q.put((ch, log_time_ns, data, publish_time_ns, sequence))
 
-    def metadata(self, name: str, data: dict) -> None:
+    def metadata(self, name: str, data: dict[str, Any]) -> None:
         self._q.put(("metadata", name, {k: str(v) for k, v in data.items()}))
 
     def _run(self) -> None:

@@ -30,10 +30,10 @@ import zenoh
 
 from bridge.wire.clock import Clock, WallClock
 from bridge.wire.link import LinkSettings, LinkShim
-from bridge.wire.messages import WireError, newer
+from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster, WireError, newer
 
 log = logging.getLogger("ammt.transport")
-T = TypeVar("T")
+T = TypeVar("T", MasterToSlave, SlaveToMaster, SlaveTelemetry)
 
 ENCODING = "application/msgpack"
 PAIR_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -133,9 +133,9 @@ class Inbox(Generic[T]):
     same machine's monotonic clock (one-machine runs), otherwise only its changes mean much.
     """
 
-    def __init__(self, cls: type, name: str, clock: Clock | None = None,
+    def __init__(self, cls: type[T], name: str, clock: Clock | None = None,
                  keep: int = 200_000) -> None:
-        self.cls = cls
+        self.cls: type[T] = cls
         self.name = name
         self.clock = clock or WallClock()
         self._lock = threading.Lock()

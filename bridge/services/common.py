@@ -1,5 +1,6 @@
-"""What the master and slave services share: signals, logging, the session and its
-endpoints, waiting for the peer, writing the run's summary."""
+"""What the master and slave services share: signals, logging, the session log, the
+service base (incarnation, loop, station, watchdog, inbox, status), writing the run's
+summary. The Zenoh side is `bridge.net.endpoint.Endpoint`."""
 
 from __future__ import annotations
 
@@ -12,19 +13,9 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
-import zenoh
-
-from bridge.net.transport import (
-    Keys,
-    RoleEndpoints,
-    ShimPump,
-    TransportConfig,
-    TransportError,
-    control_publisher,
-    open_session,
-)
-from bridge.wire.link import LinkSettings
+from bridge.net.endpoint import Endpoint
 
 
 def setup_logging(role: str, verbose: bool = False) -> logging.Logger:
@@ -49,63 +40,6 @@ def stop_on_signals() -> threading.Event:
 def new_boot_id() -> int:
     """This process's incarnation on the wire (see `MasterToSlave.boot`)."""
     return random.SystemRandom().getrandbits(62) ^ os.getpid()
-
-
-class Endpoint:
-    """One service's Zenoh side: session, egress publisher behind the link shim, the
-    liveliness token and the status and link queryables."""
-
-    def __init__(self, role: str, tc: TransportConfig, out_key: str, link: LinkSettings,
-                 status, seed: int | None = None) -> None:
-        self.role = role
-        self.keys = Keys(tc.pair)
-        self.session = open_session(tc)
-        self.subscribers: list = []
-        try:
-            self.publisher = control_publisher(self.session, out_key)
-            self.pump = ShimPump(self.publisher.put, link, seed=seed, name=f"{role}-link")
-            self.roles = RoleEndpoints(self.session, self.keys, role, status, self.pump)
-            self.roles.declare()
-        except zenoh.ZError as e:
-            self.session.close()
-            raise TransportError(f"cannot declare the {role}'s keys under "
-                                 f"{self.keys.root}: {e}") from None
-        except Exception:
-            self.session.close()
-            raise
-
-    def subscribe(self, key: str, callback) -> None:
-        self.subscribers.append(self.session.declare_subscriber(key, callback))
-
-    def peer_alive(self, peer: str) -> bool:
-        replies = self.session.liveliness().get(self.keys.alive(peer), timeout=0.5)
-        return any(r.ok is not None for r in replies)
-
-    def wait_peer(self, peer: str, timeout_s: float, stop: threading.Event) -> None:
-        t_end = time.monotonic() + timeout_s
-        while not stop.is_set():
-            if self.peer_alive(peer):
-                return
-            if time.monotonic() > t_end:
-                raise TransportError(
-                    f"no {peer} answered on {self.keys.alive(peer)} within {timeout_s:g} s "
-                    f"(is `ammt {peer}` running with the same pair and endpoints?)")
-            time.sleep(0.05)
-
-    def query_status(self, peer: str) -> dict | None:
-        for r in self.session.get(self.keys.status(peer), timeout=2.0):
-            if r.ok is not None:
-                return json.loads(r.ok.payload.to_bytes())
-        return None
-
-    def close(self) -> None:
-        self.pump.close()
-        for h in self.subscribers + self.roles.handles:
-            try:
-                h.undeclare()
-            except zenoh.ZError:
-                pass
-        self.session.close()
 
 
 def open_session_log(path: Path | None, role: str, cfg, boot: int):
@@ -148,18 +82,25 @@ class ServiceBase:
     rx_topic = ""
     """The wire topic this role receives (/s2m/state for the master, /m2s/state for the
     slave)."""
+    tx_topic = ""
+    """The wire topic this role sends."""
+    tick_topic = ""
+    """This role's tick channel (/master/tick, /slave/tick)."""
 
     def __init__(self, cfg, out: Path | None, log_path: Path | None, rate_hz: float,
-                 controller_cls, rx_cls, spin_us: float = 200.0) -> None:
+                 station_cls, rx_cls, spin_us: float = 200.0, send_every: int = 1) -> None:
         from bridge.net.transport import Inbox
         from bridge.services.loop import PeriodicLoop
 
         self.cfg, self.out, self.log_path = cfg, out, log_path
         self.boot = new_boot_id()
         self.loop = PeriodicLoop(rate_hz, spin_us=spin_us)
-        self.ctrl = controller_cls(cfg.control, 1.0 / rate_hz, boot=self.boot)
+        self.station = station_cls(cfg.control, 1.0 / rate_hz, boot=self.boot,
+                                   send_every=send_every)
+        self.ctrl = self.station.ctrl
+        self.send_every = send_every
         self.wd = cfg.watchdog.make()
-        self.inbox = Inbox(rx_cls, self.rx_topic.split("/")[1])
+        self.inbox: Inbox[Any] = Inbox(rx_cls, self.rx_topic.split("/")[1])
         self.rows: list[tuple] = []
         self.sent = 0
         self.state = "starting"
@@ -177,7 +118,7 @@ class ServiceBase:
             self.rec, self.slog = open_session_log(self.log_path, self.role, cfg, self.boot)
             if self.slog is not None:
                 control_metadata(self.rec, self.role, cfg.control, 1.0 / self.rate_hz,
-                                 self.boot)
+                                 self.boot, send_every=self.send_every)
                 self.inbox.taps.append(self.slog.tap(
                     self.rx_topic, f"ammt/{cfg.transport.pair}{self.rx_topic}"))
             return self._run(stop)
@@ -188,6 +129,20 @@ class ServiceBase:
 
     def _run(self, stop) -> dict:
         raise NotImplementedError
+
+    def publish(self, ep: Endpoint, now: int, tick: Any) -> None:
+        """After a station's tick: send its message (if the schedule had one) through the
+        egress shim, and log the message and the tick record."""
+        out = self.station.sent
+        slog = self.slog
+        if out is not None:
+            payload = out.to_wire()
+            ep.pump.submit(payload)
+            self.sent += 1
+            if slog is not None:
+                slog.tx(self.tx_topic, now, payload, out.seq)
+        if slog is not None:
+            slog.tick(self.tick_topic, tick)
 
     def base_status(self, full: bool = False) -> dict:
         """full: statistics over the whole run (the end-of-run summary), else over a recent

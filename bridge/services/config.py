@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 from bridge.control.params import ControlParams
 from bridge.control.watchdog import ArrivalWatchdog
@@ -105,7 +106,7 @@ class MasterServiceConfig:
     control: ControlParams = field(default_factory=ControlParams)
     device: DriverConfig = field(default_factory=DriverConfig)
     sim: SimWorldConfig = field(default_factory=SimWorldConfig)
-    subject: dict = field(default_factory=dict)
+    subject: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -119,7 +120,7 @@ class SlaveServiceConfig:
     robot: DriverConfig = field(default_factory=DriverConfig)
     sensor: DriverConfig = field(default_factory=DriverConfig)
     sim: SimWorldConfig = field(default_factory=SimWorldConfig)
-    standins: dict = field(default_factory=dict)
+    standins: dict[str, Any] = field(default_factory=dict)
     """Protocol stand-ins for real drivers (`ammt standins`, started by `ammt demo`)."""
 
 
@@ -132,7 +133,7 @@ TABLES = {
 }
 
 
-def structural_driver_config(kind: str, table: dict) -> DriverConfig:
+def structural_driver_config(kind: str, table: dict[str, Any]) -> DriverConfig:
     """A driver table as a `DriverConfig`, checking only its shape (the app checks the driver
     and its options against the registry: `bridge.app.registry.driver_config`)."""
     table = dict(table)
@@ -143,10 +144,14 @@ def structural_driver_config(kind: str, table: dict) -> DriverConfig:
                                for k, v in table.items()})
 
 
-def load_service_config(kind: type, path: str | Path | None,
-                        overrides: dict[str, dict] | None = None,
-                        driver_config: Callable[[str, dict], DriverConfig] | None = None,
-                        check_subject: Callable[[dict, str], object] | None = None):
+ServiceConfig = TypeVar("ServiceConfig", MasterServiceConfig, SlaveServiceConfig)
+
+
+def load_service_config(
+        kind: type[ServiceConfig], path: str | Path | None,
+        overrides: dict[str, dict[str, Any]] | None = None,
+        driver_config: Callable[[str, dict[str, Any]], DriverConfig] | None = None,
+        check_subject: Callable[[dict[str, Any], str], object] | None = None) -> ServiceConfig:
     """Load a master or slave config: file tables, then `overrides` ({table: {key: v}}).
 
     `driver_config` validates a `[device]`/`[robot]`/`[sensor]` table (default: its shape
@@ -161,7 +166,7 @@ def load_service_config(kind: type, path: str | Path | None,
         raise ConfigError(f"{where}: unknown table(s) {', '.join(sorted(unknown))}; allowed: "
                           f"{', '.join(allowed)}")
     defaults = kind()
-    values = {}
+    values: dict[str, Any] = {}
     for name in allowed:
         table = dict(doc.get(name, {}))
         table.update((overrides or {}).get(name, {}))

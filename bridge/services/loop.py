@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections import deque
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -44,12 +45,13 @@ class PeriodicLoop:
             self.next_ns += missed * self.period_ns
         return now
 
-    def stats(self, window: int | None = 5000) -> dict:
+    def stats(self, window: int | None = 5000) -> dict[str, float]:
         """Rate and overruns over the run; lateness percentiles over the last `window`
         ticks (None: every tick kept, for the end-of-run summary)."""
-        src = self.lateness_ns
-        if window and window < len(src):
-            src = itertools.islice(src, len(src) - window, len(src))
+        kept = self.lateness_ns
+        src: Iterable[int] = kept
+        if window and window < len(kept):
+            src = itertools.islice(kept, len(kept) - window, len(kept))
         lat = np.fromiter(src, dtype=float) / 1e3
         now = time.monotonic_ns()
         elapsed = (now - self.t0_ns) * 1e-9 if self.t0_ns else 0.0

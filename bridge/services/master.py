@@ -8,19 +8,19 @@ m2s period send the state to the slave through the egress link shim.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from bridge.control.master import MasterController
-from bridge.control.metrics import EnergyMeter, compute_metrics
+from bridge.control.metrics import compute_metrics
 from bridge.control.params import along
+from bridge.control.station import MasterStation
 from bridge.control.tasks import NO_PHASE, TASKS, ForceDisplay, TaskProgress
+from bridge.net.endpoint import Endpoint
 from bridge.net.transport import TransportError
-from bridge.services.common import Endpoint, ServiceBase
+from bridge.services.common import ServiceBase
 from bridge.services.config import MasterServiceConfig
 from bridge.wire.messages import SlaveToMaster
 from bridge.wire.units import F_TARGET
@@ -35,18 +35,20 @@ COLUMNS = ("t_s", "x_m", "f_m", "f_md", "k_md", "x_ref", "E_m", "master_mode", "
 class MasterService(ServiceBase):
     role = "master"
     rx_topic = "/s2m/state"
+    tx_topic = "/m2s/state"
+    tick_topic = "/master/tick"
 
     def __init__(self, cfg: MasterServiceConfig, make_device: Callable[[], HapticDevice],
                  out: Path | None = None, log_path: Path | None = None) -> None:
         """`make_device` builds the (unopened) haptic device; the app's registry knows which
         (`bridge.app.registry.make_haptic`)."""
         self.make_device = make_device
-        super().__init__(cfg, out, log_path, cfg.master.rate_hz, MasterController,
-                         SlaveToMaster, spin_us=cfg.master.spin_us)
+        super().__init__(cfg, out, log_path, cfg.master.rate_hz, MasterStation,
+                         SlaveToMaster, spin_us=cfg.master.spin_us,
+                         send_every=max(1, int(round(cfg.master.rate_hz
+                                                     / cfg.master.m2s_rate_hz))))
         self.s2m_log: list[tuple[int, int, float, float, int]] = []
         self.inbox.listeners.append(self._record_s2m)
-        self.jumps: list[tuple[float, float]] = []
-        self.resets: list[tuple[float, float]] = []
         self.t0_ns: int | None = None
         self.task_done = False
         """The simulated operator finished its task (a real device: unknown, False)."""
@@ -60,7 +62,7 @@ class MasterService(ServiceBase):
         c = self.ctrl
         out = self.base_status(full)
         out.update({"f_m": c.f_m * self.wd.scale, "f_md": c.f_md, "k_md": c.model.k,
-                    "model_updates": len(self.jumps), "t0_ns": self.t0_ns})
+                    "model_updates": len(self.station.jumps), "t0_ns": self.t0_ns})
         return out
 
     def _run(self, stop: threading.Event) -> dict:
@@ -69,9 +71,9 @@ class MasterService(ServiceBase):
         try:
             # the device first: a missing device is reported at once, not after the wait
             # for the slave; its forces stay off until the loop runs
-            with device:
-                ep = Endpoint(self.role, cfg.transport, f"ammt/{cfg.transport.pair}/m2s/state",
-                              cfg.link, self.status, seed=cfg.sim.seed)
+            with device, Endpoint(self.role, cfg.transport,
+                                  f"ammt/{cfg.transport.pair}/m2s/state", cfg.link,
+                                  self.status, seed=cfg.sim.seed) as ep:
                 self.endpoint = ep
                 try:
                     ep.subscribe(ep.keys.s2m, self.inbox.on_sample)
@@ -88,16 +90,15 @@ class MasterService(ServiceBase):
                     finally:
                         device.enable_force(False)
                 finally:
-                    ep.close()
                     self.endpoint = None
         finally:
             self.state = "stopped"
         return self.finish()
 
-    def _loop(self, device, ep: Endpoint, stop: threading.Event) -> None:
+    def _loop(self, device: HapticDevice, ep: Endpoint, stop: threading.Event) -> None:
         cfg = self.cfg
-        ctrl, wd, inbox, loop = self.ctrl, self.wd, self.inbox, self.loop
-        m2s_every = max(1, int(round(cfg.master.rate_hz / cfg.master.m2s_rate_hz)))
+        st, wd, inbox, loop = self.station, self.wd, self.inbox, self.loop
+        ctrl = st.ctrl
         rec_every = max(1, int(round(cfg.master.rate_hz / cfg.master.record_rate_hz)))
         show = device.show if isinstance(device, ForceDisplay) else None
         progress = device if isinstance(device, TaskProgress) else None
@@ -105,12 +106,9 @@ class MasterService(ServiceBase):
         if slog is not None:
             slog.rec.metadata("link", ep.pump.settings.as_dict())
         dur_ns = int(cfg.master.duration_s * 1e9)
-        energy = EnergyMeter()
-        e_m = 0.0
         f_e = x_s = 0.0
         slave_mode = 0
         i = 0
-        t_prev = None
         t_done = None
         self.state = "running"
         log.info("running %s at %g Hz, link %s", cfg.control.scheme.value, cfg.master.rate_hz,
@@ -127,8 +125,6 @@ class MasterService(ServiceBase):
                 x_s = along(cfg.control.normal, msg.x_s)
                 if show is not None:
                     show(msg.f_e)
-            p_m, v_m = device.position(), device.velocity()
-            f = ctrl.step(p_m, v_m, msg)
             was_tripped = wd.tripped
             scale = wd.step(now, inbox.last_arrival_ns)
             if wd.tripped != was_tripped:
@@ -138,35 +134,15 @@ class MasterService(ServiceBase):
                 else:
                     log.info("slave is back: ramping the force up over %g ms",
                              cfg.watchdog.resume_ms)
-            device.set_force((f[0] * scale, f[1] * scale, f[2] * scale))
-            t_rel = (now - t0) * 1e-9
-            if ctrl.jump is not None:
-                self.jumps.append((t_rel, ctrl.jump))
-            elif ctrl.reset_jump is not None:
-                self.resets.append((t_rel, ctrl.reset_jump))
-            if i % m2s_every == 0:
-                out = ctrl.message(now)
-                payload = out.to_wire()
-                ep.pump.submit(payload)
-                self.sent += 1
-                if slog is not None:
-                    slog.tx("/m2s/state", now, payload, out.seq)
-            if t_prev is not None:
-                e_m = energy.step(ctrl.f_m * scale, ctrl.v_n, (now - t_prev) * 1e-9)
-            t_prev = now
             phase, window = ((int(progress.phase), bool(progress.in_task_window))
                              if progress is not None else (NO_PHASE, False))
-            if slog is not None:
-                m = ctrl.model
-                slog.tick("/master/tick", now, (
-                    now, p_m, v_m, msg.seq if msg else -1, msg.boot if msg else -1, scale,
-                    ctrl.f_m, ctrl.f_md, math.nan if ctrl.jump is None else ctrl.jump,
-                    int(ctrl.mode), phase, window, m.k, m.x_ref, e_m))
+            tk = st.tick(now, device.position(), device.velocity(), msg, scale, phase, window)
+            device.set_force(st.force)
+            self.publish(ep, now, tk)
             if i % rec_every == 0:
-                m = ctrl.model
                 self.rows.append((
-                    now, ctrl.x_m, ctrl.f_m * scale, ctrl.f_md, m.k, m.x_ref, e_m,
-                    int(ctrl.mode), phase, window, scale, f_e, x_s, slave_mode))
+                    now, ctrl.x_m, tk.f_m * scale, tk.f_md, tk.k_md, tk.x_ref, tk.E_m, tk.mode,
+                    phase, window, scale, f_e, x_s, slave_mode))
             i += 1
             if dur_ns and now - t0 >= dur_ns:
                 break
@@ -194,8 +170,8 @@ class MasterService(ServiceBase):
             order = np.argsort(s2m[:, 0])
             series["f_e"] = np.interp(t_ns, s2m[order, 0], s2m[order, 2])
             series["x_s"] = np.interp(t_ns, s2m[order, 0], s2m[order, 3])
-        jumps = np.array(self.jumps, dtype=float).reshape(-1, 2)
-        resets = np.array(self.resets, dtype=float).reshape(-1, 2)
+        jumps = np.array(self.station.jumps, dtype=float).reshape(-1, 2)
+        resets = np.array(self.station.resets, dtype=float).reshape(-1, 2)
         m = compute_metrics(series, jumps, resets, f_target=self.f_target,
                             f_sn=self.cfg.control.f_sn, completed=self.task_done)
         summary["metrics"] = m.as_dict()

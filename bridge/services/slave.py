@@ -9,15 +9,15 @@ slave's state to the master through the egress link shim. When the master falls 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from collections.abc import Callable
 from pathlib import Path
 
 from bridge.control.params import along
-from bridge.control.slave import SlaveController
+from bridge.control.station import SlaveStation
+from bridge.net.endpoint import Endpoint
 from bridge.net.transport import control_publisher
-from bridge.services.common import Endpoint, ServiceBase
+from bridge.services.common import ServiceBase
 from bridge.services.config import SlaveServiceConfig
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
 from devices.interfaces import ForceSensor, Robot
@@ -30,6 +30,8 @@ COLUMNS = ("t_s", "x_s", "x_sd", "f_e", "slave_mode", "k", "segment", "holding")
 class SlaveService(ServiceBase):
     role = "slave"
     rx_topic = "/m2s/state"
+    tx_topic = "/s2m/state"
+    tick_topic = "/slave/tick"
 
     def __init__(self, cfg: SlaveServiceConfig,
                  make_devices: Callable[[], tuple[Robot, ForceSensor]],
@@ -37,44 +39,43 @@ class SlaveService(ServiceBase):
         """`make_devices` builds the (unopened) robot and the force sensor on it; the app's
         registry knows which (`bridge.app.registry.make_robot_and_sensor`)."""
         self.make_devices = make_devices
-        super().__init__(cfg, out, log_path, cfg.slave.rate_hz, SlaveController,
+        super().__init__(cfg, out, log_path, cfg.slave.rate_hz, SlaveStation,
                          MasterToSlave, spin_us=cfg.slave.spin_us)
-        self.holding = False
         self.telemetry_sent = 0
 
     def status(self, full: bool = False) -> dict:
         c = self.ctrl
         out = self.base_status(full)
         out.update({"f_e": c.f_e, "k": c.k, "segment": c.segment, "episode": c.episode,
-                    "holding": self.holding, "telemetry_sent": self.telemetry_sent})
+                    "holding": self.station.holding, "telemetry_sent": self.telemetry_sent})
         return out
 
     def _run(self, stop: threading.Event) -> dict:
         cfg = self.cfg
         robot, sensor = self.make_devices()
-        ep = Endpoint(self.role, cfg.transport, f"ammt/{cfg.transport.pair}/s2m/state",
-                      cfg.link, self.status, seed=cfg.sim.seed + 1)
-        self.endpoint = ep
-        tele = None
         try:
-            tele = control_publisher(ep.session, ep.keys.telemetry)
-            ep.subscribe(ep.keys.m2s, self.inbox.on_sample)
-            with robot, sensor:
+            with Endpoint(self.role, cfg.transport, f"ammt/{cfg.transport.pair}/s2m/state",
+                          cfg.link, self.status, seed=cfg.sim.seed + 1) as ep:
+                self.endpoint = ep
+                tele = control_publisher(ep.session, ep.keys.telemetry)
                 try:
-                    self._loop(robot, sensor, ep, tele, stop)
+                    ep.subscribe(ep.keys.m2s, self.inbox.on_sample)
+                    with robot, sensor:
+                        try:
+                            self._loop(robot, sensor, ep, tele, stop)
+                        finally:
+                            robot.hold()
                 finally:
-                    robot.hold()
+                    tele.undeclare()
+                    self.endpoint = None
         finally:
             self.state = "stopped"
-            if tele is not None:
-                tele.undeclare()
-            ep.close()
-            self.endpoint = None
         return self.finish()
 
-    def _loop(self, robot, sensor, ep: Endpoint, tele, stop: threading.Event) -> None:
+    def _loop(self, robot: Robot, sensor: ForceSensor, ep: Endpoint, tele,
+              stop: threading.Event) -> None:
         cfg = self.cfg
-        ctrl, wd, inbox, loop = self.ctrl, self.wd, self.inbox, self.loop
+        st, wd, inbox, loop = self.station, self.wd, self.inbox, self.loop
         n = cfg.control.normal
         tele_every = max(1, int(round(cfg.slave.rate_hz / cfg.slave.telemetry_hz)))
         dur_ns = int(cfg.slave.duration_s * 1e9)
@@ -94,44 +95,32 @@ class SlaveService(ServiceBase):
             sensor.poll(now)
             msg = inbox.take()
             wd.step(now, inbox.last_arrival_ns)
-            p_s = robot.position()
-            f_e = along(n, sensor.read())
-            if wd.tripped:
-                if not self.holding:
+            was_holding = st.holding
+            tk = st.tick(now, robot.position(), along(n, sensor.read()), msg,
+                         master_silent=wd.tripped)
+            if tk.holding:
+                if not was_holding:
                     log.warning("master silent for %g ms: holding position",
                                 cfg.watchdog.timeout_ms)
                     robot.hold()
-                    self.holding = True
-                ctrl.observe(now, p_s, f_e)
-                x_sd = p_s
             else:
-                if self.holding:
+                if was_holding:
                     log.info("master is back")
-                    self.holding = False
-                x_sd = ctrl.step(now, p_s, f_e, msg)
-                robot.command(x_sd)
-            out = ctrl.message(now)
-            payload = out.to_wire()
-            ep.pump.submit(payload)
-            self.sent += 1
-            if slog is not None:
-                slog.tx("/s2m/state", now, payload, out.seq)
-                slog.tick("/slave/tick", now, (
-                    now, p_s, f_e, msg.seq if msg else -1, msg.boot if msg else -1,
-                    self.holding, x_sd, int(ctrl.mode), ctrl.k, ctrl.segment, math.nan))
+                robot.command(tk.x_sd)
+            self.publish(ep, now, tk)
             if i % tele_every == 0:
-                st = self.inbox.stats()
+                stats = self.inbox.stats()
                 ls = loop.stats()
                 t_msg = SlaveTelemetry(self.telemetry_sent + 1, now, ls["rate_hz"],
-                                       ls.get("lateness_us_p99", 0.0), st["rejected_total"],
-                                       wd.tripped, st["delay_ms_p50"] or 0.0, self.boot)
+                                       ls.get("lateness_us_p99", 0.0), stats["rejected_total"],
+                                       wd.tripped, stats["delay_ms_p50"] or 0.0, self.boot)
                 payload = t_msg.to_wire()
                 tele.put(payload)
                 self.telemetry_sent += 1
                 if slog is not None:
                     slog.tx("/s2m/telemetry", now, payload, t_msg.seq)
-            self.rows.append(((now - t0) * 1e-9, along(n, p_s), along(n, x_sd), f_e,
-                              int(ctrl.mode), ctrl.k, ctrl.segment, self.holding))
+            self.rows.append(((now - t0) * 1e-9, along(n, tk.p_s), along(n, tk.x_sd), tk.f_e,
+                              tk.mode, tk.k, tk.segment, tk.holding))
             i += 1
             if dur_ns and now - t0 >= dur_ns:
                 break

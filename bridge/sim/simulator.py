@@ -1,8 +1,9 @@
 """Lockstep simulation: master at 4 kHz, slave at the robot's rate, a delay line per
 direction, all on one virtual clock in integer nanoseconds.
 
-The control objects are the ones the services run (`MasterController`, `SlaveController`);
-this module only wires them to the simulated devices, the operator and the links. The same
+The tick objects are the ones the services run (`MasterStation`, `SlaveStation` in
+`bridge.control.station`); this module only wires them to the simulated devices, the
+operator and the links. The same
 config and seed give bit-identical results: every random draw comes from generators spawned
 from the seed, and nothing reads the wall clock except the real-time-factor measurement.
 """
@@ -11,20 +12,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from bridge.control.master import MasterController
-from bridge.control.metrics import EnergyMeter, Metrics, compute_metrics
+from bridge.control.metrics import Metrics, compute_metrics
 from bridge.control.params import ControlParams, Scheme, along
-from bridge.control.slave import SlaveController
+from bridge.control.station import MasterStation, SlaveStation
 from bridge.control.tasks import TASKS, Phase
 from bridge.wire.link import LinkSettings, LinkShim
-from bridge.wire.messages import newest
+from bridge.wire.messages import MasterToSlave, SlaveToMaster, newest
 from bridge.wire.units import MASTER_RATE_HZ, NS_PER_S, SLAVE_RATE_HZ
 from sim_backends.drivers import SimHapticStation, SimRobotDriver, SimSensorDriver, SimWorld
 from sim_backends.environments import Environment, make_environment
@@ -92,7 +91,9 @@ class SimResult:
 
     @property
     def realtime_factor(self) -> float:
-        return self.config.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
+        duration_s = self.config.duration_s
+        assert duration_s is not None  # set by SimConfig.__post_init__
+        return duration_s / self.wall_s if self.wall_s > 0 else float("inf")
 
     def summary(self) -> dict:
         c = self.config
@@ -106,7 +107,8 @@ class SimResult:
         return out
 
 
-def _open_log(path, cfg: SimConfig, params: ControlParams, dt_m: float, dt_s: float):
+def _open_log(path, cfg: SimConfig, params: ControlParams, dt_m: float, dt_s: float,
+              m2s_every: int):
     from bridge import __version__
     from bridge.logs.session import SessionLog, control_metadata, jsonable
     from bridge.logs.writer import Recorder
@@ -118,8 +120,8 @@ def _open_log(path, cfg: SimConfig, params: ControlParams, dt_m: float, dt_s: fl
                          "ammt": __version__})
     rec.metadata("config", {"json": json.dumps(jsonable(
         dataclasses.replace(cfg, environment=None, params=params)))})
-    control_metadata(rec, "master", params, dt_m, 0)
-    control_metadata(rec, "slave", params, dt_s, 0)
+    control_metadata(rec, "master", params, dt_m, 0, send_every=m2s_every)
+    control_metadata(rec, "slave", params, dt_s, 0, send_every=1)
     return rec, SessionLog(rec, "master"), SessionLog(rec, "slave")
 
 
@@ -141,34 +143,33 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
     dt_m, dt_s = dt_m_ns * 1e-9, dt_s_ns * 1e-9
     m2s_every = max(1, int(round(cfg.master_rate_hz / cfg.m2s_rate_hz)))
     rec_every = max(1, int(round(cfg.master_rate_hz / cfg.record_rate_hz)))
+    assert cfg.duration_s is not None  # set by SimConfig.__post_init__
     end_ns = int(round(cfg.duration_s * NS_PER_S))
 
-    master = MasterController(params, dt_m)
-    slave = SlaveController(params, dt_s)
+    master_st = MasterStation(params, dt_m, send_every=m2s_every)
+    slave_st = SlaveStation(params, dt_s)
+    master, slave = master_st.ctrl, slave_st.ctrl
     station = SimHapticStation(cfg.task, subject)
     world = SimWorld(env, task.start, np.random.default_rng(seeds[1]))
     robot, sensor = SimRobotDriver(world), SimSensorDriver(world)
     link = (cfg.link or LinkSettings()).replace(delay_ms=cfg.delay_ms)
-    m2s: LinkShim = LinkShim(link, seed=int(seeds[2].generate_state(1)[0]))
-    s2m: LinkShim = LinkShim(link, seed=int(seeds[3].generate_state(1)[0]))
+    m2s: LinkShim[MasterToSlave] = LinkShim(link, seed=int(seeds[2].generate_state(1)[0]))
+    s2m: LinkShim[SlaveToMaster] = LinkShim(link, seed=int(seeds[3].generate_state(1)[0]))
     n = params.normal
     tan = (1.0, 0.0, 0.0)
 
     rec = log_m = log_s = None
     if log_path is not None:
-        rec, log_m, log_s = _open_log(log_path, cfg, params, dt_m, dt_s)
+        rec, log_m, log_s = _open_log(log_path, cfg, params, dt_m, dt_s, m2s_every)
 
     world.advance(0)
-    for dev in (station, robot, sensor):
-        dev.open()  # the sensor tares here, before contact, as a real slave does
+    for d in (station, robot, sensor):
+        d.open()  # the sensor tares here, before contact, as a real slave does
     station.enable_force(True)
     operator = station.operator
     bot = world.robot
 
     rows: list[tuple] = []
-    jumps: list[tuple[float, float]] = []
-    resets: list[tuple[float, float]] = []
-    energy = EnergyMeter()
     f_e_true = 0.0
     t_master = 0
     t_slave = 0
@@ -177,21 +178,21 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
     while t_master < end_ns:
         if t_slave <= t_master:
             world.advance(t_slave)
-            due = m2s.pop_due(t_slave)
-            msg = newest(due) if due else None
+            due_s = m2s.pop_due(t_slave)
+            msg_s = newest(due_s) if due_s else None
             f_e_true = along(n, world.sensor.true)
             p_s, f_n = bot.p, along(n, sensor.read())
-            x_sd = slave.step(t_slave, p_s, f_n, msg)
-            robot.command(x_sd)
-            out = slave.message(t_slave)
-            s2m.send(t_slave, out)
+            stk = slave_st.tick(t_slave, p_s, f_n, msg_s, f_e_true=f_e_true)
+            robot.command(stk.x_sd)
+            out_s = slave_st.sent
+            if out_s is not None:
+                s2m.send(t_slave, out_s)
             if log_s is not None:
-                for m in due:
-                    log_s.rx("/m2s/state", t_slave, m.to_wire(), m)
-                log_s.tx("/s2m/state", t_slave, out.to_wire(), out.seq)
-                log_s.tick("/slave/tick", t_slave, (
-                    t_slave, p_s, f_n, msg.seq if msg else -1, msg.boot if msg else -1, False,
-                    x_sd, int(slave.mode), slave.k, slave.segment, f_e_true))
+                for m_s in due_s:
+                    log_s.rx("/m2s/state", t_slave, m_s.to_wire(), m_s)
+                if out_s is not None:
+                    log_s.tx("/s2m/state", t_slave, out_s.to_wire(), out_s.seq)
+                log_s.tick("/slave/tick", stk)
             t_slave += dt_s_ns
             continue
         station.poll(t_master)
@@ -201,27 +202,23 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
             station.show(msg.f_e)
         dev = station.device
         p_m, v_m = dev.p, dev.v
-        dev.set_force(master.step(p_m, v_m, msg))
-        if master.jump is not None:
-            jumps.append((t_master * 1e-9, master.jump))
-        elif master.reset_jump is not None:
-            resets.append((t_master * 1e-9, master.reset_jump))
+        if log_m is not None:
+            mtk = master_st.tick(t_master, p_m, v_m, msg, phase=int(operator.phase),
+                                 window=operator.in_task_window)
+            e_m = mtk.E_m
+        else:
+            e_m = master_st.step(t_master, p_m, v_m, msg)
+        dev.set_force(master_st.force)
         if log_m is not None:
             for m in due:
                 log_m.rx("/s2m/state", t_master, m.to_wire(), m)
-        if i_m % m2s_every == 0:
-            out = master.message(t_master)
+        out = master_st.sent
+        if out is not None:
             m2s.send(t_master, out)
             if log_m is not None:
                 log_m.tx("/m2s/state", t_master, out.to_wire(), out.seq)
-        e_m = energy.step(master.f_m, master.v_n, dt_m)
         if log_m is not None:
-            model = master.model
-            log_m.tick("/master/tick", t_master, (
-                t_master, p_m, v_m, msg.seq if msg else -1, msg.boot if msg else -1, 1.0,
-                master.f_m, master.f_md, math.nan if master.jump is None else master.jump,
-                int(master.mode), int(operator.phase), operator.in_task_window, model.k,
-                model.x_ref, e_m))
+            log_m.tick("/master/tick", mtk)
         if i_m % rec_every == 0:
             p_s = bot.p
             model = master.model
@@ -234,15 +231,15 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
         i_m += 1
         t_master += dt_m_ns
     wall = time.perf_counter() - wall0
-    for dev in (station, robot, sensor):
-        dev.close()
+    for d in (station, robot, sensor):
+        d.close()
     if rec is not None:
         rec.close()
 
     arr = np.array(rows, dtype=float)
     series = {name: arr[:, i] for i, name in enumerate(COLUMNS)}
-    jarr = np.array(jumps, dtype=float).reshape(-1, 2)
-    rarr = np.array(resets, dtype=float).reshape(-1, 2)
+    jarr = np.array(master_st.jumps, dtype=float).reshape(-1, 2)
+    rarr = np.array(master_st.resets, dtype=float).reshape(-1, 2)
     metrics = compute_metrics(series, jarr, rarr, f_target=task.f_target, f_sn=params.f_sn,
                               completed=operator.phase >= Phase.RELEASE)
     return SimResult(cfg, series, jarr, metrics, wall, subject,

@@ -1,7 +1,9 @@
 """One clock abstraction: monotonic integer nanoseconds, wall or virtual.
 
-Loops, the delay line and the link shim read time only through a `Clock`, so a run on a
-`VirtualClock` is bit-reproducible.
+The simulator's delay lines and the link shim take the time as an argument and the receive
+inbox reads it through a `Clock`, so a run on virtual time is bit-reproducible. The services'
+wall-clock loop (`bridge.services.loop.PeriodicLoop`) reads `time.monotonic_ns` itself: it
+must also sleep until the next period.
 """
 
 from __future__ import annotations

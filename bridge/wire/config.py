@@ -8,6 +8,7 @@ raise `ConfigError` with the file, the key, the value and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import sys
 import types
 import typing
@@ -28,7 +29,8 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     try:
         with open(p, "rb") as fh:
-            return tomllib.load(fh)
+            data: dict[str, Any] = tomllib.load(fh)
+            return data
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {p}") from None
     except tomllib.TOMLDecodeError as e:
@@ -73,7 +75,8 @@ def _check_type(where: str, key: str, value: Any, hint: Any) -> Any:
         if not isinstance(value, list) or len(value) != len(args):
             raise ConfigError(f"{where}: {key} = {value!r} must be a list of {len(args)}")
         return tuple(_check_type(where, key, v, a) for v, a in zip(value, args, strict=True))
-    if isinstance(hint, type) and issubclass(hint, str):  # str enums
+    # str enums
+    if isinstance(hint, type) and issubclass(hint, str) and issubclass(hint, enum.Enum):
         allowed = [m.value for m in hint]
         if value not in allowed:
             raise ConfigError(f"{where}: {key} = {value!r}; allowed: {', '.join(allowed)}")

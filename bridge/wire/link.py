@@ -5,7 +5,7 @@ a constant delay, jitter (normal, uniform or Pareto, with a correlation), loss (
 correlation), duplication, reordering (netem's "reorder": some messages skip the delay) and a
 rate limit (each message occupies the link for size*8/rate seconds). It keeps no clock of its
 own: `send(t_ns, msg)` and `pop_due(t_ns)` take the time, so the simulator runs it on virtual
-time and the services on the wall clock (`bridge.transport.ShimPump`).
+time and the services on the wall clock (`bridge.net.transport.ShimPump`).
 
 Correlation: jitter follows a stationary AR(1) process z_n = rho z_{n-1} + sqrt(1 - rho^2) e_n
 (started from a draw of its stationary distribution), so every message's jitter has the
@@ -23,12 +23,12 @@ import math
 import random
 from dataclasses import dataclass
 from statistics import NormalDist
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 T = TypeVar("T")
 
 JITTER_DISTRIBUTIONS = ("normal", "uniform", "pareto")
-_NOTHING: list = []  # returned when nothing is due; callers only read it
+_NOTHING: list[Any] = []  # returned when nothing is due; callers only read it
 _PHI = NormalDist().cdf
 
 
@@ -72,8 +72,9 @@ class LinkSettings:
         if self.delay_ms > 60_000:
             raise ValueError(f"link delay_ms must be at most 60000, got {self.delay_ms}")
 
-    def replace(self, **changes: object) -> LinkSettings:
-        """A validated copy with some fields changed (unknown names raise ValueError)."""
+    def replace(self, **changes: Any) -> LinkSettings:
+        """A validated copy with some fields changed (unknown names raise ValueError; values
+        are checked by `__post_init__`, so they may come straight from a user)."""
         names = {f.name for f in dataclasses.fields(self)}
         bad = set(changes) - names
         if bad:
@@ -81,7 +82,7 @@ class LinkSettings:
                              f"{', '.join(sorted(names))}")
         return dataclasses.replace(self, **changes)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @property
@@ -187,7 +188,7 @@ class LinkShim(Generic[T]):
         self.delivered += len(out)
         return out
 
-    def counters(self) -> dict:
+    def counters(self) -> dict[str, int]:
         return {"sent": self.sent, "dropped": self.dropped, "duplicated": self.duplicated,
                 "reordered": self.reordered, "delivered": self.delivered,
                 "in_flight": len(self._heap)}

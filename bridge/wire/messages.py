@@ -13,8 +13,9 @@ receiver can count rejects and carry on.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, Protocol, TypeAlias, TypeVar
 
 import msgpack
 
@@ -29,7 +30,20 @@ STIFFNESS_MAX = 1e7  # N/m
 INT_MAX = 2**63 - 1
 
 
-def newer(kept, arrived):
+class Sequenced(Protocol):
+    """What `newer` reads of a message: its sender's incarnation and sequence number."""
+
+    @property
+    def boot(self) -> int: ...
+
+    @property
+    def seq(self) -> int: ...
+
+
+M = TypeVar("M", bound=Sequenced)
+
+
+def newer(kept: M | None, arrived: M) -> M:
     """The message a receiver keeps for its controller when `arrived` comes in while `kept`
     waits: the higher sequence number of the same sender incarnation, or the new
     incarnation's. One rule for the simulator's links and the services' inboxes, so jitter
@@ -39,9 +53,9 @@ def newer(kept, arrived):
     return kept
 
 
-def newest(msgs):
+def newest(msgs: Iterable[M]) -> M | None:
     """`newer` folded over messages in arrival order (None for none)."""
-    kept = None
+    kept: M | None = None
     for m in msgs:
         kept = newer(kept, m)
     return kept
@@ -57,16 +71,17 @@ class WireError(ValueError):
 
 
 def _float(name: str, lo: float, hi: float, v: object) -> float:
-    t = type(v)
-    if t is not float:
-        if t is not int:
-            raise WireError("type", f"{name} must be a number, got {t.__name__}")
-        v = float(v)
-    if not lo <= v <= hi:  # NaN fails every comparison
-        if v != v or v in (math.inf, -math.inf):
-            raise WireError("nonfinite", f"{name} = {v}")
-        raise WireError("range", f"{name} = {v} outside [{lo}, {hi}]")
-    return v
+    if type(v) is float:
+        f = v
+    elif type(v) is int:
+        f = float(v)
+    else:
+        raise WireError("type", f"{name} must be a number, got {type(v).__name__}")
+    if not lo <= f <= hi:  # NaN fails every comparison
+        if f != f or f in (math.inf, -math.inf):
+            raise WireError("nonfinite", f"{name} = {f}")
+        raise WireError("range", f"{name} = {f} outside [{lo}, {hi}]")
+    return f
 
 
 def _check(name: str, kind: str, lo: float, hi: float, v: object) -> object:
@@ -88,16 +103,23 @@ def _check(name: str, kind: str, lo: float, hi: float, v: object) -> object:
     return (_float(name, lo, hi, v[0]), _float(name, lo, hi, v[1]), _float(name, lo, hi, v[2]))
 
 
+W = TypeVar("W", bound="_Wire")
+
+
 class _Wire:
     TAG: ClassVar[int]
     SPEC: ClassVar[tuple[tuple[str, str, float, float], ...]]
+    # Made by @dataclass(slots=True) on each message class; annotated only, so _Wire itself
+    # still has no __slots__.
+    __slots__: ClassVar[tuple[str, ...]]
 
     def to_wire(self) -> bytes:
         fields = [getattr(self, n) for n in self.__slots__]
-        return msgpack.packb((SCHEMA_VERSION, self.TAG, *fields), use_bin_type=True)
+        packed: bytes = msgpack.packb((SCHEMA_VERSION, self.TAG, *fields), use_bin_type=True)
+        return packed
 
     @classmethod
-    def from_wire(cls, data: bytes):
+    def from_wire(cls: type[W], data: bytes) -> W:
         if len(data) > MAX_MESSAGE_BYTES:
             raise WireError("size", f"{len(data)} bytes > {MAX_MESSAGE_BYTES}")
         try:
@@ -205,3 +227,7 @@ class SlaveTelemetry(_Wire):
         ("rejected", "int", 0, INT_MAX), ("watchdog", "bool", 0, 1),
         ("delay_ms_p50", "float", -1e6, 1e6), ("boot", "int", 0, INT_MAX),
     )
+
+
+WireMessage: TypeAlias = MasterToSlave | SlaveToMaster | SlaveTelemetry
+"""Every message type on the wire."""

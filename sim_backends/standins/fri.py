@@ -85,8 +85,8 @@ class SimKukaController:
     Args:
         client_host, client_port: where the FRI client (the driver) listens.
         send_period_ms: 1, 2, 5 or 10.
-        model, tool: the arm and tool point (flange frame), as in `devices.kinematics`.
-        q0: start joints (rad), default `devices.kinematics.HOME`.
+        model, tool: the arm and tool point (flange frame), as in `devices.fri.kinematics`.
+        q0: start joints (rad), default `devices.fri.kinematics.HOME`.
         lag_s: time constant of the joints' first-order lag.
         dwell_s: seconds spent in IDLE, MONITORING_WAIT, MONITORING_READY and COMMANDING_WAIT
             before moving on to COMMANDING_ACTIVE; None stays in `initial_state` until

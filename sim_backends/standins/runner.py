@@ -42,10 +42,10 @@ class SlaveStandins:
         return self.env.force(self._world(p_base), v)
 
     def _force_now(self) -> Vec3:
-        return self._force_base(tuple(self.fri.tool_position()), tuple(self.fri.tool_velocity()))
+        return self._force_base(self.fri.tool_position(), self.fri.tool_velocity())
 
     def tool_world(self) -> Vec3:
-        return self._world(tuple(self.fri.tool_position()))
+        return self._world(self.fri.tool_position())
 
     def start(self) -> SlaveStandins:
         self.netft.start()
@@ -59,5 +59,5 @@ class SlaveStandins:
     def __enter__(self) -> SlaveStandins:
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()

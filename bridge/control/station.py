@@ -1,0 +1,185 @@
+"""One tick object per side: everything a master or slave does in one control period
+besides talking to hardware and the network.
+
+The simulator, the services and re-simulation all call `MasterStation.tick` and
+`SlaveStation.tick`; none of them re-implements a part of it. A station owns its controller
+(`MasterController`, `SlaveController`), the record of model updates and resets (master),
+the energy meter of eq. (30) (master), the hold-on-silence policy (slave) and the send
+schedule, and returns a typed tick record (`MasterTick`, `SlaveTick`): the controller's
+inputs and outputs of the period, enough to re-run it. The MCAP schema of a tick channel is
+generated from these dataclasses (`bridge.logs.session.tick_schema`), so a field is added
+here and nowhere else.
+
+The shell (simulator, service) decides the period's inputs: the device state, the newest
+message, the watchdog's scale or verdict, and what the operator reports; it applies the
+outputs: `force` to the haptic device, `MasterTick`/`SlaveTick.x_sd` to the robot, `sent`
+to the link.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from bridge.control.master import MasterController
+from bridge.control.metrics import EnergyMeter
+from bridge.control.params import ControlParams
+from bridge.control.slave import SlaveController
+from bridge.control.tasks import NO_PHASE
+from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
+
+
+class _Record:
+    """A tick record as a positional row (the MCAP tick message is its msgpack array)."""
+
+    __slots__ = ()
+
+    def row(self) -> tuple[object, ...]:
+        return tuple(getattr(self, f.name) for f in fields(self))  # type: ignore[arg-type]
+
+
+@dataclass(slots=True)
+class MasterTick(_Record):
+    """One master period. Inputs: `t_ns`, `p_m`, `v_m`, the message taken (`taken_seq`,
+    `taken_boot`; -1 when none), the watchdog's `scale`, the operator's `phase` and
+    `window`. Outputs: the rendered normal force before the scale `f_m` (the device gets
+    `f_m * scale`), the model force `f_md`, the force `jump` a stiffness update caused (NaN
+    when none), the master `mode`, the model's `k_md` and `x_ref`, and the energy `E_m`."""
+
+    t_ns: int
+    p_m: Vec3
+    v_m: Vec3
+    taken_seq: int
+    taken_boot: int
+    scale: float
+    f_m: float
+    f_md: float
+    jump: float
+    mode: int
+    phase: int
+    window: bool
+    k_md: float
+    x_ref: float
+    E_m: float
+
+
+@dataclass(slots=True)
+class SlaveTick(_Record):
+    """One slave period. Inputs: `t_ns`, the robot's `p_s`, the measured normal force
+    `f_e`, the message taken (`taken_seq`, `taken_boot`; -1 when none), and whether the
+    robot was `holding` because the master was silent. Outputs: the position command
+    `x_sd`, the slave `mode`, the stiffness `k` and its `segment`. `f_e_true` is the
+    noise-free contact force where a simulator knows it (NaN on hardware)."""
+
+    t_ns: int
+    p_s: Vec3
+    f_e: float
+    taken_seq: int
+    taken_boot: int
+    holding: bool
+    x_sd: Vec3
+    mode: int
+    k: float
+    segment: int
+    f_e_true: float
+
+
+class MasterStation:
+    """The master's period: `tick` steps the controller, records model updates and resets,
+    integrates the energy, sends every `send_every`-th period and returns the record
+    (`step` does the same but for the record).
+
+    After `tick`: `force` is the force vector for the device (N, scaled by the watchdog),
+    `sent` the m2s message of this period (or None), `jumps` and `resets` the
+    (t_s from the first tick, change of the rendered force) of every update and reset."""
+
+    def __init__(self, params: ControlParams, dt: float, boot: int = 0,
+                 send_every: int = 1) -> None:
+        if send_every < 1:
+            raise ValueError(f"send_every must be >= 1, got {send_every}")
+        self.ctrl = MasterController(params, dt, boot=boot)
+        self.dt = dt
+        self.send_every = send_every
+        self.energy = EnergyMeter()
+        self.jumps: list[tuple[float, float]] = []
+        self.resets: list[tuple[float, float]] = []
+        self.force: Vec3 = (0.0, 0.0, 0.0)
+        self.sent: MasterToSlave | None = None
+        self.ticks = 0
+        self.t0_ns: int | None = None
+        self._t_prev_ns: int | None = None
+
+    def step(self, t_ns: int, p_m: Vec3, v_m: Vec3, msg: SlaveToMaster | None,
+             scale: float = 1.0) -> float:
+        """The period's work without its record (a caller that keeps none: the simulator
+        without a log); returns E_m. `tick` is this plus the record."""
+        c = self.ctrl
+        f = c.step(p_m, v_m, msg)
+        # f * 1.0 is f: skip the product when the watchdog does not scale (the simulator)
+        self.force = f if scale == 1.0 else (f[0] * scale, f[1] * scale, f[2] * scale)
+        t0 = self.t0_ns
+        if t0 is None:
+            t0 = self.t0_ns = t_ns
+        if c.jump is not None:
+            self.jumps.append(((t_ns - t0) * 1e-9, c.jump))
+        elif c.reset_jump is not None:
+            self.resets.append(((t_ns - t0) * 1e-9, c.reset_jump))
+        self.sent = c.message(t_ns) if self.ticks % self.send_every == 0 else None
+        # eq. (30) over the force the device rendered; the first period counts as nominal
+        t_prev = self._t_prev_ns
+        dt = self.dt if t_prev is None else (t_ns - t_prev) * 1e-9
+        self._t_prev_ns = t_ns
+        self.ticks += 1
+        return self.energy.step(c.f_m * scale, c.v_n, dt)
+
+    def tick(self, t_ns: int, p_m: Vec3, v_m: Vec3, msg: SlaveToMaster | None,
+             scale: float = 1.0, phase: int = NO_PHASE, window: bool = False) -> MasterTick:
+        """One period (`step`) and its record."""
+        e_m = self.step(t_ns, p_m, v_m, msg, scale)
+        c = self.ctrl
+        model = c.model
+        jump = c.jump
+        return MasterTick(
+            t_ns, p_m, v_m, -1 if msg is None else msg.seq, -1 if msg is None else msg.boot,
+            scale, c.f_m, c.f_md, math.nan if jump is None else jump, int(c.mode), phase,
+            window, model.k, model.x_ref, e_m)
+
+
+class SlaveStation:
+    """The slave's period: `tick` steps the controller, or, while the master is silent,
+    holds (the controller only observes, and the position command is where the robot is),
+    and sends the slave's state every `send_every`-th period.
+
+    After `tick`: `sent` is the s2m message of this period (or None), `holding` whether the
+    robot holds for the master's silence."""
+
+    def __init__(self, params: ControlParams, dt: float, boot: int = 0,
+                 send_every: int = 1) -> None:
+        if send_every < 1:
+            raise ValueError(f"send_every must be >= 1, got {send_every}")
+        self.ctrl = SlaveController(params, dt, boot=boot)
+        self.send_every = send_every
+        self.holding = False
+        self.sent: SlaveToMaster | None = None
+        self.ticks = 0
+
+    def tick(self, t_ns: int, p_s: Vec3, f_e: float, msg: MasterToSlave | None,
+             master_silent: bool = False, f_e_true: float = math.nan) -> SlaveTick:
+        c = self.ctrl
+        if master_silent:
+            # hold where the robot is; the next step starts from the measured state
+            c.observe(t_ns, p_s, f_e)
+            x_sd = p_s
+        else:
+            x_sd = c.step(t_ns, p_s, f_e, msg)
+        self.holding = master_silent
+        self.sent = c.message(t_ns) if self.ticks % self.send_every == 0 else None
+        self.ticks += 1
+        return SlaveTick(
+            t_ns, p_s, f_e, msg.seq if msg is not None else -1,
+            msg.boot if msg is not None else -1, master_silent, x_sd, int(c.mode), c.k,
+            c.segment, f_e_true)
+
+
+TICK_RECORDS: dict[str, type[_Record]] = {"/master/tick": MasterTick, "/slave/tick": SlaveTick}
+"""The tick channel of each role's log and its record type."""
