@@ -12,7 +12,9 @@ from pathlib import Path
 
 import pytest
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+pytestmark = pytest.mark.slow  # every test here starts other processes
 
 
 def cli(*args: str, timeout: float = 150, env: dict | None = None):

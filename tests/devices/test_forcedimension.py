@@ -30,7 +30,7 @@ from devices import forcedimension as fdmod
 from devices.forcedimension import RATED_FORCE_N, ForceDimensionDevice
 from devices.interfaces import DeviceError
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 FAKES = Path(__file__).resolve().parent / "fakes"
 
 DHD_ERROR_COM = 2
@@ -449,6 +449,7 @@ def _one_error_line(r: subprocess.CompletedProcess) -> str:
     return lines[0][len("ERROR "):]
 
 
+@pytest.mark.slow
 @needs_fdc
 def test_a_fresh_process_finds_the_fake_through_fdsdk(sdk_root: Path):
     r = _run(OPEN_AND_REPORT, build.fake_env(sdk_root))
@@ -456,6 +457,7 @@ def test_a_fresh_process_finds_the_fake_through_fdsdk(sdk_root: Path):
     assert r.stdout.strip() == "OPEN delta.3 10001 20.0"
 
 
+@pytest.mark.slow
 @needs_fdc
 @no_system_sdk
 def test_missing_sdk_is_one_line(tmp_path: Path):
@@ -465,6 +467,7 @@ def test_missing_sdk_is_one_line(tmp_path: Path):
     assert "Could not find libdrd" in msg  # the package's own diagnosis, kept on the line
 
 
+@pytest.mark.slow
 @needs_fdc
 @no_system_sdk
 def test_an_sdk_older_than_3_16_is_rejected_in_one_line(sdk_root: Path):
@@ -473,6 +476,7 @@ def test_an_sdk_older_than_3_16_is_rejected_in_one_line(sdk_root: Path):
     assert msg.startswith("Force Dimension SDK not found") and "3.14" in msg
 
 
+@pytest.mark.slow
 def test_package_not_installed_is_one_line(tmp_path: Path):
     blocker = """
         import sys
@@ -488,6 +492,7 @@ def test_package_not_installed_is_one_line(tmp_path: Path):
     assert "forcedimension-core package is not installed" in msg
 
 
+@pytest.mark.slow
 @needs_fdc
 @no_system_sdk
 def test_a_library_missing_a_declared_function_is_one_line(sdk_root: Path, tmp_path: Path):
@@ -502,6 +507,7 @@ def test_a_library_missing_a_declared_function_is_one_line(sdk_root: Path, tmp_p
     assert msg.startswith("Force Dimension SDK unusable") and "drdStop" in msg
 
 
+@pytest.mark.slow
 @needs_fdc
 @no_system_sdk
 def test_open_retries_the_import_after_fdsdk_is_fixed(sdk_root: Path, tmp_path: Path):

@@ -1,5 +1,5 @@
 """FRI 1.15: the wire encoding, and the real driver (`devices.fri.FRIRobot`) end to end over
-UDP on 127.0.0.1 against the simulated KUKA controller (`sim_backends.fri_sim`).
+UDP on 127.0.0.1 against the simulated KUKA controller (`sim_backends.standins.fri`).
 
 Timing: the assertions are about what was sent and received (recorded by the stand-in), never
 about wall-clock deadlines; waits poll a condition with a generous timeout.

@@ -19,6 +19,8 @@ from bridge.net.transport import TransportConfig, open_session
 from bridge.sim import SimConfig, simulate
 from bridge.wire.messages import SlaveToMaster
 
+pytestmark = pytest.mark.slow  # every test here starts other processes
+
 
 def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True,

@@ -16,6 +16,8 @@ from pairs import Pair
 
 from bridge.wire.messages import MasterToSlave, SlaveToMaster
 
+pytestmark = pytest.mark.slow  # every test here starts other processes
+
 
 @pytest.fixture
 def pair_factory(tmp_path):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 _spec = importlib.util.spec_from_file_location("goldens", ROOT / "scripts" / "goldens.py")
 goldens = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(goldens)

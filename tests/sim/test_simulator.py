@@ -40,6 +40,7 @@ def test_different_seeds_give_different_subjects_and_runs():
     assert not np.array_equal(a.series["f_e"], b.series["f_e"])
 
 
+@pytest.mark.slow
 def test_cli_json_is_deterministic(tmp_path):
     outs = []
     for i in range(2):
@@ -50,6 +51,7 @@ def test_cli_json_is_deterministic(tmp_path):
     assert outs[0] == outs[1]
 
 
+@pytest.mark.slow
 def test_adaptive_250ms_cli_is_stable_without_jumps(tmp_path):
     p = run_cli("sim", "--scheme", "adaptive", "--task", "press", "--env", "quadratic",
                 "--delay-ms", "250", "--json", "--out", str(tmp_path))
@@ -107,6 +109,7 @@ def test_user_environment_replaces_builtin():
     assert hard.series["x_s"].min() > soft.series["x_s"].min()
 
 
+@pytest.mark.slow
 def test_bad_options_give_one_line_and_exit_2(tmp_path):
     p = run_cli("sim", "--delay-ms", "-5", "--out", str(tmp_path))
     assert p.returncode == 2
@@ -122,6 +125,7 @@ def test_bad_options_give_one_line_and_exit_2(tmp_path):
     assert p.returncode == 2 and "not found" in p.stderr
 
 
+@pytest.mark.slow
 def test_config_file_sets_subject_fields(tmp_path):
     cfg = tmp_path / "s.toml"
     cfg.write_text('[sim]\nseed = 4\nduration_s = 3.0\n[subject]\nhand_damping = 2.5\n')

@@ -1,5 +1,5 @@
-"""The netem-like link shim (`bridge.link`) on virtual time, its wall-clock pump
-(`bridge.transport.ShimPump`) and the link query parser.
+"""The netem-like link shim (`bridge.wire.link`) on virtual time, its wall-clock pump
+(`bridge.net.transport.ShimPump`) and the link query parser.
 
 Statistical tests are seeded (so never flaky) and their tolerances come from the sample size:
 each bound is 5 standard errors of the estimator under the configured model, so a correct

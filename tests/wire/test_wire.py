@@ -1,4 +1,4 @@
-"""The msgpack wire schema (`bridge.messages`) and the receive inbox (`bridge.transport.Inbox`).
+"""The msgpack wire schema (`bridge.wire.messages`) and the receive inbox (`bridge.net.transport.Inbox`).
 
 Every message type is driven from its own SPEC, so a field added to a SPEC is covered by the
 round trip and by every per-field reject below without editing this file.
