@@ -1,0 +1,85 @@
+"""The per-side tick objects: send schedule, hold-on-silence, records, schema from fields."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from bridge.control.params import ControlParams, Scheme
+from bridge.control.station import MasterStation, MasterTick, SlaveStation, SlaveTick
+from bridge.control.tasks import NO_PHASE
+from bridge.logs.session import TICKS, tick_schema
+from bridge.wire.messages import MasterToSlave
+
+P0 = (0.0, 0.0, 0.01)
+V0 = (0.0, 0.0, 0.0)
+
+
+def test_master_sends_every_nth_period_with_advancing_sequence():
+    st = MasterStation(ControlParams(), 2.5e-4, send_every=4)
+    sent = []
+    for i in range(12):
+        st.tick(i * 250_000, P0, V0, None)
+        sent.append(st.sent)
+    assert [m is not None for m in sent] == [True, False, False, False] * 3
+    assert [m.seq for m in sent if m is not None] == [1, 2, 3]
+
+
+def test_master_record_holds_inputs_and_outputs():
+    st = MasterStation(ControlParams(), 1e-3)
+    tk = st.tick(5_000_000, P0, V0, None, scale=0.5, phase=2, window=True)
+    assert isinstance(tk, MasterTick)
+    assert (tk.t_ns, tk.p_m, tk.v_m, tk.scale, tk.phase, tk.window) == (
+        5_000_000, P0, V0, 0.5, 2, True)
+    assert (tk.taken_seq, tk.taken_boot) == (-1, -1)
+    assert math.isnan(tk.jump) and tk.f_m == 0.0 and tk.mode == 0
+    assert tk.row() == tuple(getattr(tk, f.name) for f in dataclasses.fields(tk))
+    assert MasterStation(ControlParams(), 1e-3).tick(0, P0, V0, None).phase == NO_PHASE
+
+
+def test_master_step_is_tick_without_the_record():
+    a, b = MasterStation(ControlParams(), 1e-3), MasterStation(ControlParams(), 1e-3)
+    for i in range(5):
+        p = (0.0, 0.0, 0.01 - 1e-4 * i)
+        e = a.step(i * 1_000_000, p, (0.0, 0.0, -0.1), None)
+        tk = b.tick(i * 1_000_000, p, (0.0, 0.0, -0.1), None)
+        assert e == tk.E_m and a.force == b.force
+
+
+def test_scale_reaches_the_device_force_and_the_energy():
+    st = MasterStation(ControlParams(scheme=Scheme.DIRECT), 1e-3)
+    st.ctrl.model.on_update(0.0, 0.0, 0.0, 2.0)  # direct reflection renders 2 N
+    tk = st.tick(0, P0, (0.0, 0.0, 0.1), None, scale=0.25)
+    assert tk.f_m == pytest.approx(2.0)
+    assert st.force[2] == pytest.approx(2.0 * 0.25 * st.ctrl.n[2])
+    assert tk.E_m == pytest.approx(-(2.0 * 0.25) * 0.1 * 1e-3)
+
+
+def test_slave_holds_while_the_master_is_silent():
+    st = SlaveStation(ControlParams(scheme=Scheme.MMT), 1 / 450)
+    msg = MasterToSlave(1, 0, (0.0, 0.0, 0.005), V0, 0.0, False, 7)
+    tk = st.tick(0, P0, 0.0, msg)
+    assert not tk.holding and tk.x_sd == (0.0, 0.0, 0.005)  # tracks the master
+    msg2 = MasterToSlave(2, 1, (0.0, 0.0, 0.0), V0, 0.0, False, 7)
+    tk = st.tick(2_222_222, (0.0, 0.0, 0.009), 0.0, msg2, master_silent=True)
+    assert tk.holding and st.holding
+    assert tk.x_sd == (0.0, 0.0, 0.009)  # holds where the robot is, ignores the message
+    assert (tk.taken_seq, tk.taken_boot) == (2, 7)
+    assert isinstance(tk, SlaveTick) and st.sent is not None
+
+
+def test_send_every_must_be_positive():
+    with pytest.raises(ValueError):
+        MasterStation(ControlParams(), 1e-3, send_every=0)
+    with pytest.raises(ValueError):
+        SlaveStation(ControlParams(), 1e-3, send_every=0)
+
+
+def test_tick_schema_is_generated_from_the_record():
+    for topic, cls in (("/master/tick", MasterTick), ("/slave/tick", SlaveTick)):
+        names = [f.name for f in dataclasses.fields(cls)]
+        assert [n for n, _ in TICKS[topic]] == names
+        title, schema = tick_schema(topic)
+        assert all(f'"title": "{n}"' in schema.decode() for n in names)
