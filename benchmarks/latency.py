@@ -72,8 +72,10 @@ def ping_both(s: zenoh.Session, n: int, period_s: float) -> tuple[np.ndarray, np
         got.set()
 
     inbox.listeners.append(on_svc)
-    subs = [s.declare_subscriber("bench/raw/pong", on_raw),
-            s.declare_subscriber("bench/svc/pong", inbox.on_sample)]
+    subs = [
+        s.declare_subscriber("bench/raw/pong", on_raw),
+        s.declare_subscriber("bench/svc/pong", inbox.on_sample),
+    ]
     time.sleep(0.5)
     payload = bytes(64)
     for i in range(n):
@@ -83,8 +85,9 @@ def ping_both(s: zenoh.Session, n: int, period_s: float) -> tuple[np.ndarray, np
         got.wait(0.5)
         time.sleep(period_s)
         got.clear()
-        m = MasterToSlave(i + 1, time.monotonic_ns(), (0.01, 0.02, 0.03), (0.0, 0.0, -0.01),
-                          1.5, True, 7)
+        m = MasterToSlave(
+            i + 1, time.monotonic_ns(), (0.01, 0.02, 0.03), (0.0, 0.0, -0.01), 1.5, True, 7
+        )
         pump.submit(m.to_wire())
         got.wait(0.5)
         time.sleep(period_s)
@@ -132,8 +135,12 @@ def main() -> None:
         pong(args.pong)
         return
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    child = subprocess.Popen([sys.executable, __file__, "--pong", endpoint],
-                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [sys.executable, __file__, "--pong", endpoint],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert child.stdout.readline().strip() == "ready"
     s = open_session(TransportConfig(pair="bench", connect=(endpoint,)))
     try:
@@ -147,18 +154,23 @@ def main() -> None:
     print(f"one-way latency, 127.0.0.1, {len(raw_a)} / {len(svc_a)} messages at ~1 kHz")
     print(f"  raw zenoh-python   p50 {r50:7.1f} us   p99 {r99:7.1f} us")
     print(f"  services transport p50 {s50:7.1f} us   p99 {s99:7.1f} us")
-    print(f"  ratio services/raw p50 {s50 / r50:7.2f}      p99 {s99 / r99:7.2f}   "
-          "(target p50 <= 1.3)")
+    print(
+        f"  ratio services/raw p50 {s50 / r50:7.2f}      p99 {s99 / r99:7.2f}   (target p50 <= 1.3)"
+    )
     e = shim_error(2000)
     e50, e99 = pct(e)
-    print(f"link shim error at 50 ms (published - due), {len(e)} messages: "
-          f"p50 {e50:.3f} ms  p99 {e99:.3f} ms  max {e.max():.3f} ms  (target p99 <= 0.5)")
+    print(
+        f"link shim error at 50 ms (published - due), {len(e)} messages: "
+        f"p50 {e50:.3f} ms  p99 {e99:.3f} ms  max {e.max():.3f} ms  (target p99 <= 0.5)"
+    )
     for hz in (1000.0, 4000.0):
         st = loop_lateness(hz, args.loop_seconds)
-        print(f"master loop at {hz:.0f} Hz for {args.loop_seconds:g} s: rate "
-              f"{st['rate_hz']:.1f} Hz, lateness p50 {st['lateness_us_p50']:.1f} us, "
-              f"p99 {st['lateness_us_p99']:.1f} us, max {st['lateness_us_max']:.0f} us, "
-              f"overruns {st['overruns']}" + ("  (target p99 <= 100 us)" if hz == 1000 else ""))
+        print(
+            f"master loop at {hz:.0f} Hz for {args.loop_seconds:g} s: rate "
+            f"{st['rate_hz']:.1f} Hz, lateness p50 {st['lateness_us_p50']:.1f} us, "
+            f"p99 {st['lateness_us_p99']:.1f} us, max {st['lateness_us_max']:.0f} us, "
+            f"overruns {st['overruns']}" + ("  (target p99 <= 100 us)" if hz == 1000 else "")
+        )
 
 
 if __name__ == "__main__":

@@ -44,10 +44,15 @@ def main() -> None:
             sub = rx.declare_subscriber(
                 "ammt/bench/s2m/state",
                 lambda s, got=got: got.append(
-                    (time.monotonic_ns(), SlaveToMaster.from_wire(s.payload.to_bytes()).seq)))
+                    (time.monotonic_ns(), SlaveToMaster.from_wire(s.payload.to_bytes()).seq)
+                ),
+            )
             time.sleep(0.5)
-            t = threading.Thread(target=republish, args=(tx, sel, "bench", rate),
-                                 kwargs={"on_put": lambda m, t, put=put: put.append(t)})
+            t = threading.Thread(
+                target=republish,
+                args=(tx, sel, "bench", rate),
+                kwargs={"on_put": lambda m, t, put=put: put.append(t)},
+            )
             t.start()
             t.join()
             time.sleep(0.2)
@@ -57,13 +62,19 @@ def main() -> None:
             e_rx = np.abs(np.diff(a[:, 0]) - np.diff(t_rec) / rate) / 1e6
             e_tx = np.abs(np.diff(np.array(put)) - np.diff(rec_t) / rate) / 1e6
             gap = np.median(np.diff(a[:, 0])) / 1e6
-            print(f"rate {rate:g}: {len(a)}/{len(sel)} received, median gap {gap:.3f} ms "
-                  f"(recorded {np.median(np.diff(rec_t)) / 1e6:.3f} ms / {rate:g})")
-            print(f"  gap error at the publisher  p50 {np.percentile(e_tx, 50):.3f} ms  "
-                  f"p99 {np.percentile(e_tx, 99):.3f} ms  max {e_tx.max():.3f} ms")
-            print(f"  gap error at the subscriber p50 {np.percentile(e_rx, 50):.3f} ms  "
-                  f"p99 {np.percentile(e_rx, 99):.3f} ms  max {e_rx.max():.3f} ms "
-                  "(target p99 <= 1 ms)")
+            print(
+                f"rate {rate:g}: {len(a)}/{len(sel)} received, median gap {gap:.3f} ms "
+                f"(recorded {np.median(np.diff(rec_t)) / 1e6:.3f} ms / {rate:g})"
+            )
+            print(
+                f"  gap error at the publisher  p50 {np.percentile(e_tx, 50):.3f} ms  "
+                f"p99 {np.percentile(e_tx, 99):.3f} ms  max {e_tx.max():.3f} ms"
+            )
+            print(
+                f"  gap error at the subscriber p50 {np.percentile(e_rx, 50):.3f} ms  "
+                f"p99 {np.percentile(e_rx, 99):.3f} ms  max {e_rx.max():.3f} ms "
+                "(target p99 <= 1 ms)"
+            )
     finally:
         tx.close()
         rx.close()

@@ -42,15 +42,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
-    cfg = dict(scheme="adaptive", task="press", env="quadratic", delay_ms=100.0,
-               duration_s=10.0, seed=0)
+    cfg = dict(
+        scheme="adaptive", task="press", env="quadratic", delay_ms=100.0, duration_s=10.0, seed=0
+    )
     sim_walls, bare_walls = [], []
     for i in range(args.repeat):
         r = simulate(SimConfig(**cfg))
         sim_walls.append(r.wall_s)
         bare_walls.append(bare_loop(10.0, 4000.0, 450.0))
-        print(f"run {i + 1}/{args.repeat}: sim {r.wall_s:.3f} s, bare loop "
-              f"{bare_walls[-1]:.4f} s", flush=True)
+        print(
+            f"run {i + 1}/{args.repeat}: sim {r.wall_s:.3f} s, bare loop {bare_walls[-1]:.4f} s",
+            flush=True,
+        )
     sim = statistics.median(sim_walls)
     bare = statistics.median(bare_walls)
     print("simulated 10.0 s at 4 kHz (40000 master + 4500 slave ticks), 100 ms delay")

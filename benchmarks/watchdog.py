@@ -37,8 +37,9 @@ def once(tmp: Path) -> dict:
         time.sleep(0.5)
         t_restart = time.monotonic_ns()
         pair.start_slave()
-        pair.wait_master_state(lambda s: not s["watchdog"]["tripped"] and s["f_m"] > 1.0, 30,
-                               "force again")
+        pair.wait_master_state(
+            lambda s: not s["watchdog"]["tripped"] and s["f_m"] > 1.0, 30, "force again"
+        )
         pair.stop("master")
         pair.stop("slave")
         summary = json.loads((tmp / "master" / "summary.json").read_text())
@@ -52,11 +53,14 @@ def once(tmp: Path) -> dict:
     back = (t > t_restart) & (data["watchdog_scale"] > 0.0)
     i_back = int(np.argmax(back))
     i_full = int(np.argmax((t > t_restart) & (data["watchdog_scale"] >= 1.0)))
-    return {"detect_ms": (t[i_trip] - t_kill) / 1e6, "ramp_ms": (t[i_zero] - t[i_trip]) / 1e6,
-            "kill_to_zero_ms": (t[i_zero] - t_kill) / 1e6,
-            "restart_to_first_message_ms": (t[i_back] - t_restart) / 1e6,
-            "resume_ms": (t[i_full] - t[i_back]) / 1e6,
-            "force_before_kill_N": float(data["f_m"][max(0, i_trip - 1)])}
+    return {
+        "detect_ms": (t[i_trip] - t_kill) / 1e6,
+        "ramp_ms": (t[i_zero] - t[i_trip]) / 1e6,
+        "kill_to_zero_ms": (t[i_zero] - t_kill) / 1e6,
+        "restart_to_first_message_ms": (t[i_back] - t_restart) / 1e6,
+        "resume_ms": (t[i_full] - t[i_back]) / 1e6,
+        "force_before_kill_N": float(data["f_m"][max(0, i_trip - 1)]),
+    }
 
 
 def main() -> None:

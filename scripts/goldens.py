@@ -32,8 +32,14 @@ TICK_TOPICS = ("/master/tick", "/slave/tick")
 
 
 def cases() -> list[tuple[str, str, str, int, int]]:
-    return [(s, t, e, d, seed) for s in SCHEMES for t in TASKS for e in ENVS
-            for d in DELAYS_MS for seed in SEEDS]
+    return [
+        (s, t, e, d, seed)
+        for s in SCHEMES
+        for t in TASKS
+        for e in ENVS
+        for d in DELAYS_MS
+        for seed in SEEDS
+    ]
 
 
 def case_id(case: tuple) -> str:
@@ -52,8 +58,23 @@ def _cli_main():
 def sim_summary(case: tuple, out_dir: Path, log: bool = False) -> dict:
     """`ammt sim ... --json` run in this process; the wall-time fields dropped."""
     s, t, e, d, seed = case
-    argv = ["sim", "--scheme", s, "--task", t, "--env", e, "--delay-ms", str(d),
-            "--seed", str(seed), "--json", "--no-plot", "--out", str(out_dir)]
+    argv = [
+        "sim",
+        "--scheme",
+        s,
+        "--task",
+        t,
+        "--env",
+        e,
+        "--delay-ms",
+        str(d),
+        "--seed",
+        str(seed),
+        "--json",
+        "--no-plot",
+        "--out",
+        str(out_dir),
+    ]
     if not log:
         argv.append("--no-log")
     buf = io.StringIO()
@@ -111,8 +132,10 @@ def main() -> int:
     old_ticks = json.loads((GOLDENS / "ticks.json").read_text())
     bad = [k for k in old if old[k] != summaries.get(k)]
     if bad or old_ticks != ticks:
-        print(f"changed: {len(bad)} summaries {bad[:5]}; ticks "
-              f"{'same' if old_ticks == ticks else 'differ'}")
+        print(
+            f"changed: {len(bad)} summaries {bad[:5]}; ticks "
+            f"{'same' if old_ticks == ticks else 'differ'}"
+        )
         return 1
     print(f"identical: {len(old)} summaries and the tick channels")
     return 0

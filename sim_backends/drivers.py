@@ -163,8 +163,9 @@ class SimSensorDriver(ForceSensor):
         self.world.sensor.bias()
 
 
-def make_sim_slave(env: str = "quadratic", task: str = "press", seed: int = 0,
-                   env_params: dict | None = None) -> tuple[SimRobotDriver, SimSensorDriver]:
+def make_sim_slave(
+    env: str = "quadratic", task: str = "press", seed: int = 0, env_params: dict | None = None
+) -> tuple[SimRobotDriver, SimSensorDriver]:
     """The simulated robot and sensor over one simulated object, starting where the task
     starts (the master's handle and the robot's tool begin at the same point)."""
     t = make_task(task)
@@ -178,8 +179,8 @@ def make_sim_slave(env: str = "quadratic", task: str = "press", seed: int = 0,
 # simulation context (task, env, seed, subject) and, to a sensor, the robot it is mounted
 # on, to any factory whose signature names them, simulated or not.
 
-def sim_haptic(task: str = "press", seed: int = 0,
-               subject: dict | None = None) -> SimHapticStation:
+
+def sim_haptic(task: str = "press", seed: int = 0, subject: dict | None = None) -> SimHapticStation:
     """`[device] driver = "sim"`: the simulated device held by the seed's virtual subject
     (`subject`: fields set on top of the drawn subject)."""
     return SimHapticStation(task, draw_subject(seed, subject))
@@ -193,7 +194,9 @@ def sim_robot(task: str = "press", env: str = "quadratic", seed: int = 0) -> Sim
 def sim_sensor(robot: Robot) -> SimSensorDriver:
     """`[sensor] driver = "sim"`: the F/T sensor on the simulated robot's tool."""
     if not isinstance(robot, SimRobotDriver):
-        raise ValueError("the simulated sensor measures the simulated robot's contact: use "
-                         "driver = \"sim\" for both [robot] and [sensor], or real drivers for "
-                         "both (the FRI and Net F/T stand-ins: configs/slave-sim-fri.toml)")
+        raise ValueError(
+            "the simulated sensor measures the simulated robot's contact: use "
+            'driver = "sim" for both [robot] and [sensor], or real drivers for '
+            "both (the FRI and Net F/T stand-ins: configs/slave-sim-fri.toml)"
+        )
     return SimSensorDriver(robot.world)

@@ -27,8 +27,12 @@ class NormalContact:
 
     name = "contact"
 
-    def __init__(self, surface: float = 0.0, normal: Vec3 = (0.0, 0.0, 1.0),
-                 extent: tuple[float, float] | None = None) -> None:
+    def __init__(
+        self,
+        surface: float = 0.0,
+        normal: Vec3 = (0.0, 0.0, 1.0),
+        extent: tuple[float, float] | None = None,
+    ) -> None:
         """extent: (x_min, x_max) along world x where the object exists (None: everywhere)."""
         self.surface = surface
         self.normal = normal
@@ -89,7 +93,7 @@ class HuntCrossley(NormalContact):
         self.k, self.n, self.alpha = k, n, alpha
 
     def normal_force(self, d: float, d_dot: float) -> float:
-        return self.k * d ** self.n * (1.0 + self.alpha * d_dot)
+        return self.k * d**self.n * (1.0 + self.alpha * d_dot)
 
 
 class SiliconeBlock(HuntCrossley):
@@ -101,8 +105,14 @@ class SiliconeBlock(HuntCrossley):
 
     name = "silicone"
 
-    def __init__(self, youngs: float = 25e3, poisson: float = 0.5, radius: float = 10 * MM,
-                 alpha: float = 0.5, **kw) -> None:
+    def __init__(
+        self,
+        youngs: float = 25e3,
+        poisson: float = 0.5,
+        radius: float = 10 * MM,
+        alpha: float = 0.5,
+        **kw,
+    ) -> None:
         e_star = youngs / (1.0 - poisson * poisson)
         super().__init__(k=4.0 / 3.0 * e_star * math.sqrt(radius), n=1.5, alpha=alpha, **kw)
 
@@ -117,5 +127,6 @@ def make_environment(name: str, **kw) -> NormalContact:
         cls = ENVIRONMENTS[name]
     except KeyError:
         raise ValueError(
-            f"unknown environment {name!r}; choose one of {', '.join(ENVIRONMENTS)}") from None
+            f"unknown environment {name!r}; choose one of {', '.join(ENVIRONMENTS)}"
+        ) from None
     return cls(**kw)

@@ -12,8 +12,9 @@ from devices.interfaces import HapticDevice, Vec3
 
 
 class SimHapticDevice(HapticDevice):
-    def __init__(self, p0: Vec3 = (0.0, 0.0, 0.02), mass: float = 0.05,
-                 damping: float = 0.5) -> None:
+    def __init__(
+        self, p0: Vec3 = (0.0, 0.0, 0.02), mass: float = 0.05, damping: float = 0.5
+    ) -> None:
         self.p: Vec3 = p0
         self.v: Vec3 = (0.0, 0.0, 0.0)
         self.f: Vec3 = (0.0, 0.0, 0.0)

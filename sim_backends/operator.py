@@ -59,8 +59,11 @@ class Subject:
         values = {}
         for f in fields(cls):
             mean = getattr(base, f.name)
-            values[f.name] = mean if f.name == "hold_s" else float(
-                mean * rng.uniform(1.0 - spread, 1.0 + spread))
+            values[f.name] = (
+                mean
+                if f.name == "hold_s"
+                else float(mean * rng.uniform(1.0 - spread, 1.0 + spread))
+            )
         return cls(**values)
 
 
@@ -84,8 +87,11 @@ class SimOperator:
 
     def hand_force(self, p_m: Vec3, v_m: Vec3) -> Vec3:
         k, b, hd = self.s.hand_stiffness, self.s.hand_damping, self.p_hd
-        return (k * (hd[0] - p_m[0]) - b * v_m[0], k * (hd[1] - p_m[1]) - b * v_m[1],
-                k * (hd[2] - p_m[2]) - b * v_m[2])
+        return (
+            k * (hd[0] - p_m[0]) - b * v_m[0],
+            k * (hd[1] - p_m[1]) - b * v_m[1],
+            k * (hd[2] - p_m[2]) - b * v_m[2],
+        )
 
     @property
     def in_task_window(self) -> bool:

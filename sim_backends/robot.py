@@ -15,8 +15,9 @@ from devices.interfaces import Robot, Vec3
 
 
 class SimRobot(Robot):
-    def __init__(self, p0: Vec3 = (0.0, 0.0, 0.02), lag_s: float = SLAVE_LAG_S,
-                 v_max: float = 0.25) -> None:
+    def __init__(
+        self, p0: Vec3 = (0.0, 0.0, 0.02), lag_s: float = SLAVE_LAG_S, v_max: float = 0.25
+    ) -> None:
         self.p: Vec3 = p0
         self.v: Vec3 = (0.0, 0.0, 0.0)
         self.cmd: Vec3 = p0

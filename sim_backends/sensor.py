@@ -16,8 +16,13 @@ class SimForceSensor(ForceSensor):
     (an untared F/T sensor reads a few tenths of a newton of offset).
     """
 
-    def __init__(self, rng: np.random.Generator, noise_std: float = SENSOR_NOISE_STD_N,
-                 rate_hz: float = 1000.0, bias: Vec3 = (0.3, -0.2, 0.5)) -> None:
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        noise_std: float = SENSOR_NOISE_STD_N,
+        rate_hz: float = 1000.0,
+        bias: Vec3 = (0.3, -0.2, 0.5),
+    ) -> None:
         self.rng = rng
         self.noise_std = noise_std
         self.period_ns = int(round(1e9 / rate_hz))
@@ -51,8 +56,11 @@ class SimForceSensor(ForceSensor):
             self.next_ns = t_ns + self.period_ns
             n = self._draw()
             b = self.bias_true
-            self.sample = (f_true[0] + b[0] + n[0], f_true[1] + b[1] + n[1],
-                           f_true[2] + b[2] + n[2])
+            self.sample = (
+                f_true[0] + b[0] + n[0],
+                f_true[1] + b[1] + n[1],
+                f_true[2] + b[2] + n[2],
+            )
 
     def read(self) -> Vec3:
         s, z = self.sample, self.tare

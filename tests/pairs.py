@@ -18,9 +18,15 @@ from bridge.net.transport import TransportConfig, open_session
 
 
 class Pair:
-    def __init__(self, tmp: Path, scheme: str = "adaptive", delay_ms: float = 50.0,
-                 duration_s: float = 20.0, extra_master: list[str] | None = None,
-                 extra_slave: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        tmp: Path,
+        scheme: str = "adaptive",
+        delay_ms: float = 50.0,
+        duration_s: float = 20.0,
+        extra_master: list[str] | None = None,
+        extra_slave: list[str] | None = None,
+    ) -> None:
         self.tmp = tmp
         self.port = free_port()
         self.pair = f"t{os.getpid()}x{self.port}"
@@ -35,8 +41,13 @@ class Pair:
     def _spawn(self, role: str, args: list[str], log: Path) -> subprocess.Popen:
         fh = open(log, "w")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        p = subprocess.Popen([sys.executable, "-m", "bridge.cli", role, *args], stdout=fh,
-                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+        p = subprocess.Popen(
+            [sys.executable, "-m", "bridge.cli", role, *args],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+        )
         fh.close()
         return p
 
@@ -46,24 +57,47 @@ class Pair:
     def start_slave(self, timeout_s: float = 30.0) -> None:
         self.n_slave += 1
         log = self.tmp / f"slave{self.n_slave}.log"
-        self.slave = self._spawn("slave", [*self.common(), "--listen", self.endpoint,
-                                           "--out", str(self.tmp / f"slave{self.n_slave}"),
-                                           "--log", str(self.tmp / f"slave{self.n_slave}.mcap"),
-                                           *self.extra_slave], log)
-        wait_for(lambda: "ready on" in log.read_text(), timeout_s,
-                 lambda: f"slave did not start: {log.read_text()[-2000:]}")
+        self.slave = self._spawn(
+            "slave",
+            [
+                *self.common(),
+                "--listen",
+                self.endpoint,
+                "--out",
+                str(self.tmp / f"slave{self.n_slave}"),
+                "--log",
+                str(self.tmp / f"slave{self.n_slave}.mcap"),
+                *self.extra_slave,
+            ],
+            log,
+        )
+        wait_for(
+            lambda: "ready on" in log.read_text(),
+            timeout_s,
+            lambda: f"slave did not start: {log.read_text()[-2000:]}",
+        )
 
     def start_master(self) -> None:
-        self.master = self._spawn("master", [*self.common(), "--connect", self.endpoint,
-                                             "--duration", str(self.duration_s),
-                                             "--out", str(self.tmp / "master"),
-                                             "--log", str(self.tmp / "master.mcap"),
-                                             *self.extra_master], self.tmp / "master.log")
+        self.master = self._spawn(
+            "master",
+            [
+                *self.common(),
+                "--connect",
+                self.endpoint,
+                "--duration",
+                str(self.duration_s),
+                "--out",
+                str(self.tmp / "master"),
+                "--log",
+                str(self.tmp / "master.mcap"),
+                *self.extra_master,
+            ],
+            self.tmp / "master.log",
+        )
 
     def open_session(self) -> zenoh.Session:
         if self.session is None:
-            self.session = open_session(TransportConfig(pair=self.pair,
-                                                        connect=(self.endpoint,)))
+            self.session = open_session(TransportConfig(pair=self.pair, connect=(self.endpoint,)))
         return self.session
 
     def query(self, key: str, timeout: float = 2.0) -> dict | None:
@@ -86,8 +120,11 @@ class Pair:
                 return True
             return False
 
-        wait_for(check, timeout_s, lambda: f"master never reached {what}: "
-                 f"{(self.tmp / 'master.log').read_text()[-2000:]}")
+        wait_for(
+            check,
+            timeout_s,
+            lambda: f"master never reached {what}: {(self.tmp / 'master.log').read_text()[-2000:]}",
+        )
         return box
 
     def stop(self, role: str, timeout_s: float = 15.0) -> int:

@@ -29,13 +29,19 @@ def describe(kind: str, name: str, dev) -> str:
     if kind == "device":
         t = getattr(dev, "type_name", "simulated device")
         serial = getattr(dev, "serial_number", None)
-        return (f"{t}" + (f" (serial {serial})" if serial is not None else "")
-                + f", position {_fmt(dev.position())} m")
+        return (
+            f"{t}"
+            + (f" (serial {serial})" if serial is not None else "")
+            + f", position {_fmt(dev.position())} m"
+        )
     if kind == "robot":
         st = dev.status() if hasattr(dev, "status") else {}
-        extra = (f", session {st.get('session_state')}, quality {st.get('quality')}, send "
-                 f"period {st.get('send_period_ms')} ms, commanding {st.get('commanding')}"
-                 if st else "")
+        extra = (
+            f", session {st.get('session_state')}, quality {st.get('quality')}, send "
+            f"period {st.get('send_period_ms')} ms, commanding {st.get('commanding')}"
+            if st
+            else ""
+        )
         return f"tool at {_fmt(dev.position())} m" + extra
     st = dev.stats() if hasattr(dev, "stats") else {}
     extra = f", {st.get('rate_hz', 0):.0f} Hz, {st.get('gaps', 0)} gaps" if st else ""
@@ -49,8 +55,9 @@ def check(doc: dict) -> list[tuple[str, str, bool, str]]:
     if not kinds:
         raise ValueError("the config has no [device], [robot] or [sensor] table")
     sim = doc.get("sim", {})
-    ctx = SimContext(task=sim.get("task", "press"), env=sim.get("env", "quadratic"),
-                     seed=sim.get("seed", 0))
+    ctx = SimContext(
+        task=sim.get("task", "press"), env=sim.get("env", "quadratic"), seed=sim.get("seed", 0)
+    )
     cfgs = {k: driver_config(k, doc[k]) for k in kinds}
     results: list[tuple[str, str, bool, str]] = []
 
@@ -65,11 +72,19 @@ def check(doc: dict) -> list[tuple[str, str, bool, str]]:
         except DeviceError as e:
             failed("device", dc, e)
     rdc, sdc = cfgs.get("robot"), cfgs.get("sensor")
-    if rdc is not None and sdc is not None and \
-            spec("robot", rdc.driver).simulated != spec("sensor", sdc.driver).simulated:
-        failed("sensor", sdc, DeviceError(
-            "a simulated robot and sensor go together: set driver = \"sim\" in both [robot] "
-            "and [sensor], or real drivers in both"))
+    if (
+        rdc is not None
+        and sdc is not None
+        and spec("robot", rdc.driver).simulated != spec("sensor", sdc.driver).simulated
+    ):
+        failed(
+            "sensor",
+            sdc,
+            DeviceError(
+                'a simulated robot and sensor go together: set driver = "sim" in both [robot] '
+                "and [sensor], or real drivers in both"
+            ),
+        )
         sdc = None
     with ExitStack() as stack:
         robot = None
@@ -82,8 +97,7 @@ def check(doc: dict) -> list[tuple[str, str, bool, str]]:
         if sdc is not None:
             try:
                 sensor = stack.enter_context(make_sensor(sdc, robot, ctx))  # type: ignore[arg-type]
-                results.append(("sensor", sdc.driver, True,
-                                describe("sensor", sdc.driver, sensor)))
+                results.append(("sensor", sdc.driver, True, describe("sensor", sdc.driver, sensor)))
             except DeviceError as e:
                 failed("sensor", sdc, e)
     return results

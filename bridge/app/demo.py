@@ -47,8 +47,11 @@ def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
 
 
 def _last_line(path: Path) -> str:
-    lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()] \
-        if path.exists() else []
+    lines = (
+        [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+        if path.exists()
+        else []
+    )
     return lines[-1] if lines else "(no output)"
 
 
@@ -63,25 +66,63 @@ def service_cmd(role: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", "bridge.cli", role, *args]
 
 
-def run_demo(out: Path, scheme: str = "adaptive", delay_ms: float = 50.0, task: str = "press",
-             duration_s: float = 20.0, seed: int = 0, master_rate_hz: float = 1000.0,
-             master_config: str | None = None, slave_config: str | None = None,
-             extra_master: list[str] | None = None, extra_slave: list[str] | None = None,
-             say=lambda s: print(s, file=sys.stderr, flush=True)) -> tuple[int, dict]:
+def run_demo(
+    out: Path,
+    scheme: str = "adaptive",
+    delay_ms: float = 50.0,
+    task: str = "press",
+    duration_s: float = 20.0,
+    seed: int = 0,
+    master_rate_hz: float = 1000.0,
+    master_config: str | None = None,
+    slave_config: str | None = None,
+    extra_master: list[str] | None = None,
+    extra_slave: list[str] | None = None,
+    say=lambda s: print(s, file=sys.stderr, flush=True),
+) -> tuple[int, dict]:
     """Run the demo; returns (exit code, summary). Logs and per-service outputs go to out/."""
     out.mkdir(parents=True, exist_ok=True)
     port = free_port()
     pair = f"demo{os.getpid()}x{port}"
     endpoint = f"tcp/127.0.0.1:{port}"
-    common = ["--pair", pair, "--scheme", scheme, "--delay-ms", str(delay_ms),
-              "--task", task, "--seed", str(seed)]
-    slave_args = [*(["-c", slave_config] if slave_config else []), *common,
-                  "--listen", endpoint, "--out", str(out / "slave"),
-                  "--log", str(out / "slave.mcap"), *(extra_slave or [])]
-    master_args = [*(["-c", master_config] if master_config else []), *common,
-                   "--connect", endpoint, "--rate-hz", str(master_rate_hz),
-                   "--duration", str(duration_s), "--out", str(out / "master"),
-                   "--log", str(out / "master.mcap"), *(extra_master or [])]
+    common = [
+        "--pair",
+        pair,
+        "--scheme",
+        scheme,
+        "--delay-ms",
+        str(delay_ms),
+        "--task",
+        task,
+        "--seed",
+        str(seed),
+    ]
+    slave_args = [
+        *(["-c", slave_config] if slave_config else []),
+        *common,
+        "--listen",
+        endpoint,
+        "--out",
+        str(out / "slave"),
+        "--log",
+        str(out / "slave.mcap"),
+        *(extra_slave or []),
+    ]
+    master_args = [
+        *(["-c", master_config] if master_config else []),
+        *common,
+        "--connect",
+        endpoint,
+        "--rate-hz",
+        str(master_rate_hz),
+        "--duration",
+        str(duration_s),
+        "--out",
+        str(out / "master"),
+        "--log",
+        str(out / "master.mcap"),
+        *(extra_master or []),
+    ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     slave_log, master_log = out / "slave.log", out / "master.log"
     standins = None
@@ -89,30 +130,46 @@ def run_demo(out: Path, scheme: str = "adaptive", delay_ms: float = 50.0, task: 
         st_log = out / "standins.log"
         with open(st_log, "w") as fh:
             standins = subprocess.Popen(
-                service_cmd("standins", ["-c", slave_config, "--task", task, "--seed",
-                                         str(seed)]),
-                stdout=fh, stderr=fh, env=env, stdin=subprocess.DEVNULL)
+                service_cmd("standins", ["-c", slave_config, "--task", task, "--seed", str(seed)]),
+                stdout=fh,
+                stderr=fh,
+                env=env,
+                stdin=subprocess.DEVNULL,
+            )
         if not _wait_for_line(st_log, "ready:", standins, 30.0):
             say(f"demo: the hardware stand-ins did not start: {_last_line(st_log)}")
             _stop(standins)
             return 1, {}
-        say("demo: FRI and Net F/T stand-ins ready (the slave runs the real fri and netft "
-            "drivers against them)")
-    say(f"demo: slave on {endpoint} (pair {pair}), {scheme}, {delay_ms:g} ms each way, "
-        f"task {task}")
+        say(
+            "demo: FRI and Net F/T stand-ins ready (the slave runs the real fri and netft "
+            "drivers against them)"
+        )
+    say(f"demo: slave on {endpoint} (pair {pair}), {scheme}, {delay_ms:g} ms each way, task {task}")
     with open(slave_log, "w") as fs:
-        slave = subprocess.Popen(service_cmd("slave", slave_args), stdout=fs, stderr=fs,
-                                 env=env, stdin=subprocess.DEVNULL)
+        slave = subprocess.Popen(
+            service_cmd("slave", slave_args),
+            stdout=fs,
+            stderr=fs,
+            env=env,
+            stdin=subprocess.DEVNULL,
+        )
     master = None
     try:
         if not _wait_for_line(slave_log, "ready on", slave, 30.0):
             say(f"demo: the slave did not start: {_last_line(slave_log)}")
             return 1, {}
-        say("demo: slave ready; starting the master (the simulated operator presses, holds, "
-            "lets go)")
+        say(
+            "demo: slave ready; starting the master (the simulated operator presses, holds, "
+            "lets go)"
+        )
         with open(master_log, "w") as fm:
-            master = subprocess.Popen(service_cmd("master", master_args), stdout=fm, stderr=fm,
-                                      env=env, stdin=subprocess.DEVNULL)
+            master = subprocess.Popen(
+                service_cmd("master", master_args),
+                stdout=fm,
+                stderr=fm,
+                env=env,
+                stdin=subprocess.DEVNULL,
+            )
         t0 = time.monotonic()
         last = -1
         while master.poll() is None:
@@ -142,8 +199,10 @@ def run_demo(out: Path, scheme: str = "adaptive", delay_ms: float = 50.0, task: 
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     ok = rc_master == 0 and rc_slave == 0
     if not ok:
-        say(f"demo: a service failed (master exit {rc_master}, slave exit {rc_slave}); "
-            f"logs in {out}")
+        say(
+            f"demo: a service failed (master exit {rc_master}, slave exit {rc_slave}); "
+            f"logs in {out}"
+        )
     return (0 if ok else 1), summary
 
 
@@ -151,12 +210,17 @@ def merge_summaries(ms: dict, ss: dict, scheme: str, delay_ms: float, task: str)
     m = ms.get("metrics", {})
     loop = ms.get("loop", {})
     out = {
-        "scheme": scheme, "task": task, "delay_ms": delay_ms,
-        "stable": m.get("stable"), "task_completed": m.get("task_completed"),
-        "e_em": m.get("e_em"), "e_te": m.get("e_te"),
+        "scheme": scheme,
+        "task": task,
+        "delay_ms": delay_ms,
+        "stable": m.get("stable"),
+        "task_completed": m.get("task_completed"),
+        "e_em": m.get("e_em"),
+        "e_te": m.get("e_te"),
         "max_force_jump_N": m.get("max_force_jump_N"),
         "max_reset_jump_N": m.get("max_reset_jump_N"),
-        "model_updates": m.get("model_updates"), "energy_J": m.get("energy_J"),
+        "model_updates": m.get("model_updates"),
+        "energy_J": m.get("energy_J"),
         "max_abs_force_N": m.get("max_abs_force_N"),
         "mean_force_window_N": m.get("mean_force_window_N"),
         "delay_m2s_ms_p50": ss["m2s"]["delay_ms_p50"],
@@ -168,9 +232,12 @@ def merge_summaries(ms: dict, ss: dict, scheme: str, delay_ms: float, task: str)
         "slave_rate_hz": ss.get("loop", {}).get("rate_hz"),
         "rejected": ms["s2m"]["rejected_total"] + ss["m2s"]["rejected_total"],
         # the slave holding after the master has finished is the end of the run, not a fault
-        "watchdog_events": ms["watchdog"]["events"] + ss["watchdog"]["events"]
+        "watchdog_events": ms["watchdog"]["events"]
+        + ss["watchdog"]["events"]
         - (1 if ss["watchdog"]["tripped"] and ms.get("state") == "stopped" else 0),
-        "m2s_sent": ms["sent"], "m2s_received": ss["m2s"]["received"],
-        "s2m_sent": ss["sent"], "s2m_received": ms["s2m"]["received"],
+        "m2s_sent": ms["sent"],
+        "m2s_received": ss["m2s"]["received"],
+        "s2m_sent": ss["sent"],
+        "s2m_received": ms["s2m"]["received"],
     }
     return out

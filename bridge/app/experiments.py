@@ -26,9 +26,11 @@ def _fmt(v: float | None, spec: str = ".3g") -> str:
 
 def contact_table(rows: Sequence[dict]) -> str:
     """One row per run."""
-    head = ("| scheme | delay (ms) | stable | e_em | e_te | max force jump (N) | "
-            "peak E_m (mJ) | final E_m (mJ) | osc. RMS (N) | contact losses | updates |\n"
-            "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|\n")
+    head = (
+        "| scheme | delay (ms) | stable | e_em | e_te | max force jump (N) | "
+        "peak E_m (mJ) | final E_m (mJ) | osc. RMS (N) | contact losses | updates |\n"
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+    )
     lines = [
         f"| {r['scheme']} | {r['delay_ms']:g} | {'yes' if r['stable'] else '**no**'} | "
         f"{_fmt(r['e_em'])} | {_fmt(r['e_te'])} | {_fmt(r['max_force_jump_N'])} | "
@@ -49,24 +51,32 @@ def population_table(rows: Sequence[dict]) -> str:
         vals = [r[key] * scale for r in rs if r[key] is not None]
         return _fmt(statistics.median(vals)) if vals else "n/a"
 
-    head = ("| scheme | delay (ms) | stable | median e_em | median e_te | "
-            "median max jump (N) | worst max jump (N) | median final E_m (mJ) |\n"
-            "|---|---:|---:|---:|---:|---:|---:|---:|\n")
+    head = (
+        "| scheme | delay (ms) | stable | median e_em | median e_te | "
+        "median max jump (N) | worst max jump (N) | median final E_m (mJ) |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|\n"
+    )
     lines = []
     for (scheme, d), rs in groups.items():
         n_ok = sum(r["stable"] for r in rs)
         worst = max(r["max_force_jump_N"] for r in rs)
-        lines.append(f"| {scheme} | {d:g} | {n_ok}/{len(rs)} | {med(rs, 'e_em')} | "
-                     f"{med(rs, 'e_te')} | {med(rs, 'max_force_jump_N')} | {_fmt(worst)} | "
-                     f"{med(rs, 'energy_J', 1e3)} |")
+        lines.append(
+            f"| {scheme} | {d:g} | {n_ok}/{len(rs)} | {med(rs, 'e_em')} | "
+            f"{med(rs, 'e_te')} | {med(rs, 'max_force_jump_N')} | {_fmt(worst)} | "
+            f"{med(rs, 'energy_J', 1e3)} |"
+        )
     return head + "\n".join(lines) + "\n"
 
 
-def run_contact(out: Path, base: SimConfig | None = None,
-                delays: Sequence[float] = CONTACT_DELAYS_MS,
-                schemes: Sequence[Scheme] = tuple(Scheme), subjects: int = 1,
-                plots: bool = True,
-                progress: Callable[[str], None] | None = None) -> list[dict]:
+def run_contact(
+    out: Path,
+    base: SimConfig | None = None,
+    delays: Sequence[float] = CONTACT_DELAYS_MS,
+    schemes: Sequence[Scheme] = tuple(Scheme),
+    subjects: int = 1,
+    plots: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict]:
     """Run the grid for `subjects` seeds starting at base.seed; write a CSV per run, a
     figure per run of the first subject, results.json and results.md."""
     base = base or SimConfig(env="quadratic")
@@ -79,10 +89,15 @@ def run_contact(out: Path, base: SimConfig | None = None,
         for scheme in schemes:
             for d in delays:
                 n += 1
-                cfg = dataclasses.replace(base, scheme=scheme, task="press", delay_ms=d,
-                                          seed=seed, duration_s=None,
-                                          params=dataclasses.replace(base.params, scheme=scheme)
-                                          if base.params else None)
+                cfg = dataclasses.replace(
+                    base,
+                    scheme=scheme,
+                    task="press",
+                    delay_ms=d,
+                    seed=seed,
+                    duration_s=None,
+                    params=dataclasses.replace(base.params, scheme=scheme) if base.params else None,
+                )
                 r = simulate(cfg)
                 name = f"{scheme.value}_{d:g}ms_seed{seed}"
                 write_csv(r, out / f"{name}.csv")
@@ -90,15 +105,21 @@ def run_contact(out: Path, base: SimConfig | None = None,
                     plot_run(r, out / f"{name}.png")
                 s = r.summary()
                 rows.append(s)
-                say(f"[{n}/{total}] {name}: {'stable' if s['stable'] else 'UNSTABLE'}, "
+                say(
+                    f"[{n}/{total}] {name}: {'stable' if s['stable'] else 'UNSTABLE'}, "
                     f"max jump {s['max_force_jump_N']:.3g} N, e_em {_fmt(s['e_em'])}, "
-                    f"{s['realtime_factor']:.0f}x real time")
+                    f"{s['realtime_factor']:.0f}x real time"
+                )
     (out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     first = [r for r in rows if r["seed"] == base.seed]
-    text = (f"# Contact experiment (Sec. V), {base.env} object\n\n"
-            f"## Subject seed {base.seed}\n\n" + contact_table(first))
+    text = (
+        f"# Contact experiment (Sec. V), {base.env} object\n\n"
+        f"## Subject seed {base.seed}\n\n" + contact_table(first)
+    )
     if subjects > 1:
-        text += (f"\n## {subjects} virtual subjects (seeds {base.seed} to "
-                 f"{base.seed + subjects - 1})\n\n" + population_table(rows))
+        text += (
+            f"\n## {subjects} virtual subjects (seeds {base.seed} to "
+            f"{base.seed + subjects - 1})\n\n" + population_table(rows)
+        )
     (out / "results.md").write_text(text)
     return rows

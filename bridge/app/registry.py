@@ -73,8 +73,7 @@ class SimContext:
 def spec(kind: str, name: str) -> DriverSpec:
     table = DRIVERS[kind]
     if name not in table:
-        raise ValueError(f"[{kind}] driver = {name!r} is unknown; available: "
-                         f"{', '.join(table)}")
+        raise ValueError(f"[{kind}] driver = {name!r} is unknown; available: {', '.join(table)}")
     return table[name]
 
 
@@ -94,12 +93,15 @@ def driver_config(kind: str, table: dict[str, Any]) -> DriverConfig:
     for key, value in table.items():
         if key not in allowed:
             if not allowed:
-                raise ValueError(f"[{kind}] driver = {name!r} takes no options (got "
-                                 f"{', '.join(sorted(table))})"
-                                 + ("; the simulation is set in [sim]" if name == "sim"
-                                    else ""))
-            raise ValueError(f"[{kind}] {key!r} is not an option of driver {name!r}; allowed: "
-                             f"{', '.join(allowed)}")
+                raise ValueError(
+                    f"[{kind}] driver = {name!r} takes no options (got "
+                    f"{', '.join(sorted(table))})"
+                    + ("; the simulation is set in [sim]" if name == "sim" else "")
+                )
+            raise ValueError(
+                f"[{kind}] {key!r} is not an option of driver {name!r}; allowed: "
+                f"{', '.join(allowed)}"
+            )
         if isinstance(value, list):
             table[key] = tuple(value)
     return DriverConfig(name, table)
@@ -107,8 +109,13 @@ def driver_config(kind: str, table: dict[str, Any]) -> DriverConfig:
 
 def _build(kind: str, dc: DriverConfig, ctx: SimContext, robot: Robot | None = None) -> Any:
     fn = spec(kind, dc.driver).factory()
-    context = {"task": ctx.task, "env": ctx.env, "seed": ctx.seed,
-               "subject": ctx.subject or None, "robot": robot}
+    context = {
+        "task": ctx.task,
+        "env": ctx.env,
+        "seed": ctx.seed,
+        "subject": ctx.subject or None,
+        "robot": robot,
+    }
     kwargs = {k: v for k, v in context.items() if k in _parameters(fn)}
     try:
         return fn(**kwargs, **dc.options)
@@ -131,12 +138,15 @@ def make_sensor(dc: DriverConfig, robot: Robot, ctx: SimContext | None = None) -
     return sensor
 
 
-def make_robot_and_sensor(robot: DriverConfig, sensor: DriverConfig,
-                          ctx: SimContext | None = None) -> tuple[Robot, ForceSensor]:
+def make_robot_and_sensor(
+    robot: DriverConfig, sensor: DriverConfig, ctx: SimContext | None = None
+) -> tuple[Robot, ForceSensor]:
     if spec("robot", robot.driver).simulated != spec("sensor", sensor.driver).simulated:
-        raise DeviceError("the simulated sensor measures the simulated robot's contact: use "
-                          "driver = \"sim\" for both [robot] and [sensor], or real drivers for "
-                          "both (the FRI and Net F/T stand-ins: configs/slave-sim-fri.toml)")
+        raise DeviceError(
+            "the simulated sensor measures the simulated robot's contact: use "
+            'driver = "sim" for both [robot] and [sensor], or real drivers for '
+            "both (the FRI and Net F/T stand-ins: configs/slave-sim-fri.toml)"
+        )
     r = make_robot(robot, ctx)
     return r, make_sensor(sensor, r, ctx)
 
@@ -154,11 +164,16 @@ def load_config(kind: type, path: str | None, overrides: dict[str, dict] | None 
     against the registry (`bridge.services.config.load_service_config`)."""
     from bridge.services.config import load_service_config
 
-    return load_service_config(kind, path, overrides, driver_config=driver_config,
-                               check_subject=check_subject)
+    return load_service_config(
+        kind, path, overrides, driver_config=driver_config, check_subject=check_subject
+    )
 
 
 def sim_context(cfg: Any) -> SimContext:
     """The simulation context of a service config (`[sim]`, and `[subject]` on a master)."""
-    return SimContext(task=cfg.sim.task, env=cfg.sim.env, seed=cfg.sim.seed,
-                      subject=getattr(cfg, "subject", None) or None)
+    return SimContext(
+        task=cfg.sim.task,
+        env=cfg.sim.env,
+        seed=cfg.sim.seed,
+        subject=getattr(cfg, "subject", None) or None,
+    )

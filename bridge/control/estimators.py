@@ -29,8 +29,18 @@ class SegmentStiffnessEstimator:
     the next segment, so one bad segment does not poison the next.
     """
 
-    __slots__ = ("f_sn", "k_min", "k_max", "x0", "f0", "sxx", "sxf", "segment", "active",
-                 "rejected")
+    __slots__ = (
+        "f_sn",
+        "k_min",
+        "k_max",
+        "x0",
+        "f0",
+        "sxx",
+        "sxf",
+        "segment",
+        "active",
+        "rejected",
+    )
 
     def __init__(self, f_sn: float, k_min: float = 1.0, k_max: float = 1e6) -> None:
         if not f_sn > 0:
@@ -90,8 +100,16 @@ class ForgettingRLS:
 
     __slots__ = ("lam", "k", "p", "p_max", "phi_min", "k_min", "k_max", "k0", "p0")
 
-    def __init__(self, k0: float, lam: float, p0: float = 1e8, p_max: float = 1e12,
-                 phi_min: float = 2e-4, k_min: float = 1.0, k_max: float = 1e6) -> None:
+    def __init__(
+        self,
+        k0: float,
+        lam: float,
+        p0: float = 1e8,
+        p_max: float = 1e12,
+        phi_min: float = 2e-4,
+        k_min: float = 1.0,
+        k_max: float = 1e6,
+    ) -> None:
         if not 0.0 < lam <= 1.0:
             raise ValueError(f"forgetting factor must be in (0, 1], got {lam}")
         self.lam, self.k0, self.p0 = lam, k0, p0

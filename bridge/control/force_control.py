@@ -20,8 +20,9 @@ from bridge.control.estimators import ForgettingRLS
 class AdaptiveForceController:
     __slots__ = ("k_f", "rls", "tau_ff", "x_sd", "f_sd_prev", "df_sd", "v_max")
 
-    def __init__(self, k_f: float, rls: ForgettingRLS, tau_ff: float = 0.02,
-                 v_max: float = 0.1) -> None:
+    def __init__(
+        self, k_f: float, rls: ForgettingRLS, tau_ff: float = 0.02, v_max: float = 0.1
+    ) -> None:
         self.k_f = k_f
         self.rls = rls
         self.tau_ff = tau_ff

@@ -51,8 +51,10 @@ class MasterController:
         self.n = params.normal
         s = params.scheme
         self.model: ForceModel = (
-            AdaptiveSpring() if s is Scheme.ADAPTIVE
-            else DirectReflection() if s is Scheme.DIRECT
+            AdaptiveSpring()
+            if s is Scheme.ADAPTIVE
+            else DirectReflection()
+            if s is Scheme.DIRECT
             else FixedReferenceSpring()
         )
         self.fmu_step = params.fmu_rate_N_per_s * dt if s is Scheme.MMT_FMU else None
@@ -142,5 +144,12 @@ class MasterController:
     def message(self, t_ns: int) -> MasterToSlave:
         """The m2s message for the state after the last `step`."""
         self.seq += 1
-        return MasterToSlave(self.seq, t_ns, self.p_m, self.v_m,
-                             min(max(self.f_md, 0.0), self.f_max), self.model.active, self.boot)
+        return MasterToSlave(
+            self.seq,
+            t_ns,
+            self.p_m,
+            self.v_m,
+            min(max(self.f_md, 0.0), self.f_max),
+            self.model.active,
+            self.boot,
+        )

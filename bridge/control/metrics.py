@@ -100,7 +100,7 @@ def oscillation_rms(f: np.ndarray, dt: float, window_s: float = OSC_WINDOW_S) ->
         return 0.0
     avg = np.convolve(f, np.ones(w) / w, mode="valid")
     half = (w - 1) // 2
-    resid = f[half:half + len(avg)] - avg
+    resid = f[half : half + len(avg)] - avg
     return float(np.sqrt(np.mean(resid * resid)))
 
 
@@ -110,8 +110,14 @@ def contact_losses(f_e: np.ndarray, f_sn: float) -> int:
     return int(np.count_nonzero(c[:-1] & ~c[1:]))
 
 
-def compute_metrics(series: dict[str, np.ndarray], jumps: np.ndarray, resets: np.ndarray,
-                    f_target: float, f_sn: float, completed: bool) -> Metrics:
+def compute_metrics(
+    series: dict[str, np.ndarray],
+    jumps: np.ndarray,
+    resets: np.ndarray,
+    f_target: float,
+    f_sn: float,
+    completed: bool,
+) -> Metrics:
     """Metrics of one run. jumps, resets: (t_s, jump_N) rows of the rendered-force change at
     each stiffness update and at each model reset."""
     t, f_e, f_m, e_m = series["t_s"], series["f_e"], series["f_m"], series["E_m"]
@@ -128,8 +134,8 @@ def compute_metrics(series: dict[str, np.ndarray], jumps: np.ndarray, resets: np
         starts = np.r_[idx[0], idx[breaks + 1]]
         ends = np.r_[idx[breaks], idx[-1]]
         j = int(np.argmax(ends - starts))
-        osc = oscillation_rms(f_e[starts[j]:ends[j] + 1], dt)
-        losses = contact_losses(f_e[starts[j]:ends[j] + 1], f_sn)
+        osc = oscillation_rms(f_e[starts[j] : ends[j] + 1], dt)
+        losses = contact_losses(f_e[starts[j] : ends[j] + 1], f_sn)
     else:
         losses = 0
     max_abs = float(max(np.max(np.abs(f_m), initial=0.0), np.max(np.abs(f_e), initial=0.0)))

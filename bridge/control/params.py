@@ -80,8 +80,9 @@ def along(normal: tuple[float, float, float], p: tuple[float, float, float]) -> 
     return normal[0] * p[0] + normal[1] * p[1] + normal[2] * p[2]
 
 
-def with_normal(normal: tuple[float, float, float], p: tuple[float, float, float],
-                x_n: float) -> tuple[float, float, float]:
+def with_normal(
+    normal: tuple[float, float, float], p: tuple[float, float, float], x_n: float
+) -> tuple[float, float, float]:
     """p with its normal coordinate replaced by x_n (tangential components kept)."""
     d = x_n - along(normal, p)
     return (p[0] + d * normal[0], p[1] + d * normal[1], p[2] + d * normal[2])

@@ -55,8 +55,9 @@ class SlaveController:
         self.adaptive = params.scheme is Scheme.ADAPTIVE
         self.mode = SlaveMode.FREE if self.adaptive else SlaveMode.TRACK
         self.seg = SegmentStiffnessEstimator(params.f_sn, params.k_min, params.k_max)
-        self.rls = ForgettingRLS(params.k0, params.rls_lambda, k_min=params.k_min,
-                                 k_max=params.k_max)
+        self.rls = ForgettingRLS(
+            params.k0, params.rls_lambda, k_min=params.k_min, k_max=params.k_max
+        )
         self.fc = AdaptiveForceController(
             params.k_f,
             ForgettingRLS(params.k0, params.rls_lambda, k_min=params.k_min, k_max=params.k_max),
@@ -82,8 +83,7 @@ class SlaveController:
     def _receive(self, msg: MasterToSlave | None) -> None:
         if msg is None:
             return
-        if self.master is not None and msg.boot == self.master.boot and \
-                msg.seq <= self.master.seq:
+        if self.master is not None and msg.boot == self.master.boot and msg.seq <= self.master.seq:
             self.rejected_stale += 1
             return
         self.master = msg
@@ -115,8 +115,9 @@ class SlaveController:
             self.p_cmd = self._track(t_ns, x_s, f_e, master)
         return self.p_cmd
 
-    def _adaptive(self, t_ns: int, dt: float, p_s: Vec3, x_s: float, f_e: float,
-                  master: MasterToSlave) -> Vec3:
+    def _adaptive(
+        self, t_ns: int, dt: float, p_s: Vec3, x_s: float, f_e: float, master: MasterToSlave
+    ) -> Vec3:
         p = self.p
         mode = self.mode
         x_sd = along(self.n, master.x_m)
@@ -212,5 +213,16 @@ class SlaveController:
     def message(self, t_ns: int) -> SlaveToMaster:
         """The s2m message for the state after the last `step`."""
         self.seq += 1
-        return SlaveToMaster(self.seq, t_ns, self.k, self.segment, self.episode, self.contact,
-                             self.x_contact, self.f_e, self.p_s, int(self.mode), self.boot)
+        return SlaveToMaster(
+            self.seq,
+            t_ns,
+            self.k,
+            self.segment,
+            self.episode,
+            self.contact,
+            self.x_contact,
+            self.f_e,
+            self.p_s,
+            int(self.mode),
+            self.boot,
+        )

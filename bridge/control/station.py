@@ -93,8 +93,9 @@ class MasterStation:
     `sent` the m2s message of this period (or None), `jumps` and `resets` the
     (t_s from the first tick, change of the rendered force) of every update and reset."""
 
-    def __init__(self, params: ControlParams, dt: float, boot: int = 0,
-                 send_every: int = 1) -> None:
+    def __init__(
+        self, params: ControlParams, dt: float, boot: int = 0, send_every: int = 1
+    ) -> None:
         if send_every < 1:
             raise ValueError(f"send_every must be >= 1, got {send_every}")
         self.ctrl = MasterController(params, dt, boot=boot)
@@ -109,8 +110,9 @@ class MasterStation:
         self.t0_ns: int | None = None
         self._t_prev_ns: int | None = None
 
-    def step(self, t_ns: int, p_m: Vec3, v_m: Vec3, msg: SlaveToMaster | None,
-             scale: float = 1.0) -> float:
+    def step(
+        self, t_ns: int, p_m: Vec3, v_m: Vec3, msg: SlaveToMaster | None, scale: float = 1.0
+    ) -> float:
         """The period's work without its record (a caller that keeps none: the simulator
         without a log); returns E_m. `tick` is this plus the record."""
         c = self.ctrl
@@ -132,17 +134,38 @@ class MasterStation:
         self.ticks += 1
         return self.energy.step(c.f_m * scale, c.v_n, dt)
 
-    def tick(self, t_ns: int, p_m: Vec3, v_m: Vec3, msg: SlaveToMaster | None,
-             scale: float = 1.0, phase: int = NO_PHASE, window: bool = False) -> MasterTick:
+    def tick(
+        self,
+        t_ns: int,
+        p_m: Vec3,
+        v_m: Vec3,
+        msg: SlaveToMaster | None,
+        scale: float = 1.0,
+        phase: int = NO_PHASE,
+        window: bool = False,
+    ) -> MasterTick:
         """One period (`step`) and its record."""
         e_m = self.step(t_ns, p_m, v_m, msg, scale)
         c = self.ctrl
         model = c.model
         jump = c.jump
         return MasterTick(
-            t_ns, p_m, v_m, -1 if msg is None else msg.seq, -1 if msg is None else msg.boot,
-            scale, c.f_m, c.f_md, math.nan if jump is None else jump, int(c.mode), phase,
-            window, model.k, model.x_ref, e_m)
+            t_ns,
+            p_m,
+            v_m,
+            -1 if msg is None else msg.seq,
+            -1 if msg is None else msg.boot,
+            scale,
+            c.f_m,
+            c.f_md,
+            math.nan if jump is None else jump,
+            int(c.mode),
+            phase,
+            window,
+            model.k,
+            model.x_ref,
+            e_m,
+        )
 
 
 class SlaveStation:
@@ -153,8 +176,9 @@ class SlaveStation:
     After `tick`: `sent` is the s2m message of this period (or None), `holding` whether the
     robot holds for the master's silence."""
 
-    def __init__(self, params: ControlParams, dt: float, boot: int = 0,
-                 send_every: int = 1) -> None:
+    def __init__(
+        self, params: ControlParams, dt: float, boot: int = 0, send_every: int = 1
+    ) -> None:
         if send_every < 1:
             raise ValueError(f"send_every must be >= 1, got {send_every}")
         self.ctrl = SlaveController(params, dt, boot=boot)
@@ -163,8 +187,15 @@ class SlaveStation:
         self.sent: SlaveToMaster | None = None
         self.ticks = 0
 
-    def tick(self, t_ns: int, p_s: Vec3, f_e: float, msg: MasterToSlave | None,
-             master_silent: bool = False, f_e_true: float = math.nan) -> SlaveTick:
+    def tick(
+        self,
+        t_ns: int,
+        p_s: Vec3,
+        f_e: float,
+        msg: MasterToSlave | None,
+        master_silent: bool = False,
+        f_e_true: float = math.nan,
+    ) -> SlaveTick:
         c = self.ctrl
         if master_silent:
             # hold where the robot is; the next step starts from the measured state
@@ -176,9 +207,18 @@ class SlaveStation:
         self.sent = c.message(t_ns) if self.ticks % self.send_every == 0 else None
         self.ticks += 1
         return SlaveTick(
-            t_ns, p_s, f_e, msg.seq if msg is not None else -1,
-            msg.boot if msg is not None else -1, master_silent, x_sd, int(c.mode), c.k,
-            c.segment, f_e_true)
+            t_ns,
+            p_s,
+            f_e,
+            msg.seq if msg is not None else -1,
+            msg.boot if msg is not None else -1,
+            master_silent,
+            x_sd,
+            int(c.mode),
+            c.k,
+            c.segment,
+            f_e_true,
+        )
 
 
 TICK_RECORDS: dict[str, type[_Record]] = {"/master/tick": MasterTick, "/slave/tick": SlaveTick}

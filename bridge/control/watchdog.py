@@ -15,8 +15,16 @@ class ArrivalWatchdog:
     ramps back up over `resume_ns`. `events` counts trips; `tripped` is the current state.
     """
 
-    __slots__ = ("timeout_ns", "ramp_ns", "resume_ns", "scale", "tripped", "events",
-                 "_t_last", "_seen")
+    __slots__ = (
+        "timeout_ns",
+        "ramp_ns",
+        "resume_ns",
+        "scale",
+        "tripped",
+        "events",
+        "_t_last",
+        "_seen",
+    )
 
     def __init__(self, timeout_ns: int, ramp_ns: int, resume_ns: int) -> None:
         if timeout_ns <= 0 or ramp_ns <= 0 or resume_ns <= 0:

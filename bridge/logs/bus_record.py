@@ -14,8 +14,14 @@ from bridge.net.transport import TransportConfig, open_session
 from bridge.wire.messages import WireError
 
 
-def record(pair: str, out: Path, tc: TransportConfig, stop: threading.Event,
-           duration_s: float = 0.0, quiet: bool = False) -> dict:
+def record(
+    pair: str,
+    out: Path,
+    tc: TransportConfig,
+    stop: threading.Event,
+    duration_s: float = 0.0,
+    quiet: bool = False,
+) -> dict:
     session = open_session(tc)  # first: a transport error leaves no half-written file
     rec = Recorder(out)
     rec.metadata("run", {"role": "recorder", "pair": pair})
@@ -27,7 +33,7 @@ def record(pair: str, out: Path, tc: TransportConfig, stop: threading.Event,
     def on_sample(sample) -> None:
         now = time.monotonic_ns()
         key = str(sample.key_expr)
-        topic = "/" + key[len(prefix):] if key.startswith(prefix) else "/" + key
+        topic = "/" + key[len(prefix) :] if key.startswith(prefix) else "/" + key
         data = sample.payload.to_bytes()
         with lock:  # the main thread sums the counts for the progress line
             counts[topic] = counts.get(topic, 0) + 1
@@ -52,8 +58,12 @@ def record(pair: str, out: Path, tc: TransportConfig, stop: threading.Event,
             if not quiet and now - last >= 1.0:
                 with lock:
                     total = sum(counts.values())
-                print(f"\rrecording {out}: {total} messages, {now - t0:.0f} s", end="",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"\rrecording {out}: {total} messages, {now - t0:.0f} s",
+                    end="",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 last = now
             if duration_s and now - t0 >= duration_s:
                 break

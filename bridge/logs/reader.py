@@ -39,8 +39,16 @@ def read_log(path: str | Path) -> tuple[list[LogMessage], dict[str, dict], bool]
                     channels[rec.id] = rec
                 elif isinstance(rec, Message):
                     ch = channels[rec.channel_id]
-                    out.append(LogMessage(ch.topic, dict(ch.metadata), rec.log_time,
-                                          rec.publish_time, rec.sequence, rec.data))
+                    out.append(
+                        LogMessage(
+                            ch.topic,
+                            dict(ch.metadata),
+                            rec.log_time,
+                            rec.publish_time,
+                            rec.sequence,
+                            rec.data,
+                        )
+                    )
                 elif isinstance(rec, Metadata):
                     meta[rec.name] = dict(rec.metadata)
                 elif isinstance(rec, Footer):

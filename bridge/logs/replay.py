@@ -15,16 +15,27 @@ from bridge.logs.reader import LogMessage
 from bridge.logs.session import KEY_SUFFIX, WIRE_TOPICS
 
 
-def select(msgs: list[LogMessage], topics: list[str] | None = None, start_s: float = 0.0,
-           end_s: float | None = None) -> list[LogMessage]:
+def select(
+    msgs: list[LogMessage],
+    topics: list[str] | None = None,
+    start_s: float = 0.0,
+    end_s: float | None = None,
+) -> list[LogMessage]:
     """The wire messages to republish: tx or bus channels, filtered by topic (a name or a
     regular expression) and by time offset from the first message."""
-    wire = [m for m in msgs if m.topic in WIRE_TOPICS and
-            m.metadata.get("direction") in ("tx", "bus")]
+    wire = [
+        m for m in msgs if m.topic in WIRE_TOPICS and m.metadata.get("direction") in ("tx", "bus")
+    ]
     if topics:
         pats = [re.compile(t) for t in topics]
-        wire = [m for m in wire if any(p.fullmatch(m.topic) or p.fullmatch(m.topic.strip("/"))
-                                       or p.search(m.topic) for p in pats)]
+        wire = [
+            m
+            for m in wire
+            if any(
+                p.fullmatch(m.topic) or p.fullmatch(m.topic.strip("/")) or p.search(m.topic)
+                for p in pats
+            )
+        ]
     if not wire:
         return []
     t0 = min(m.log_time for m in msgs if m.topic in WIRE_TOPICS)
@@ -35,8 +46,15 @@ def select(msgs: list[LogMessage], topics: list[str] | None = None, start_s: flo
     return wire
 
 
-def republish(session, msgs: list[LogMessage], pair: str, rate: float = 1.0,
-              loop: bool = False, stop=None, on_put=None) -> int:
+def republish(
+    session,
+    msgs: list[LogMessage],
+    pair: str,
+    rate: float = 1.0,
+    loop: bool = False,
+    stop=None,
+    on_put=None,
+) -> int:
     """Put each message on Zenoh at its recorded time / rate. Returns messages sent."""
     from bridge.net.transport import control_publisher
 

@@ -19,14 +19,17 @@ def _series(path: str | Path) -> tuple[dict, dict, dict]:
     msgs, meta, complete = read_log(path)
     ticks = list(iter_ticks(msgs, "/master/tick"))
     if not ticks:
-        raise ValueError(f"{path}: no /master/tick channel (a master or simulator log is "
-                         "needed for the report)")
+        raise ValueError(
+            f"{path}: no /master/tick channel (a master or simulator log is needed for the report)"
+        )
     control = json.loads(meta.get("control.master", {}).get("params", "{}"))
     n = tuple(control.get("normal", (0.0, 0.0, 1.0)))
     t = np.array([tk["t_ns"] for tk in ticks], dtype=np.int64)
     p = np.array([tk["p_m"] for tk in ticks])
     s = {
-        "t_ns": t, "t_s": (t - t[0]) * 1e-9, "x_m": p @ np.array(n),
+        "t_ns": t,
+        "t_s": (t - t[0]) * 1e-9,
+        "x_m": p @ np.array(n),
         "f_m": np.array([tk["f_m"] * tk["scale"] for tk in ticks]),
         "f_md": np.array([tk["f_md"] for tk in ticks]),
         "k_md": np.array([tk["k_md"] for tk in ticks]),
@@ -36,8 +39,13 @@ def _series(path: str | Path) -> tuple[dict, dict, dict]:
         "jump": np.array([tk["jump"] for tk in ticks]),
     }
     # f_e and x_s at the slave, aligned on the master's time by the slave's send time
-    rx = [m for m in msgs if m.topic == "/s2m/state" and m.metadata.get("role") == "master"
-          and m.metadata.get("direction") == "rx"]
+    rx = [
+        m
+        for m in msgs
+        if m.topic == "/s2m/state"
+        and m.metadata.get("role") == "master"
+        and m.metadata.get("direction") == "rx"
+    ]
     delays = {}
     offset = int(meta.get("clock", {}).get("monotonic_to_unix_offset_ns", 0))
     if rx:
@@ -72,8 +80,14 @@ def make_report(path: str | Path, out: str | Path) -> Path:
     s, info, control = _series(path)
     j = ~np.isnan(s["jump"])
     jumps = np.c_[s["t_s"][j], s["jump"][j]]
-    m = compute_metrics(s, jumps, np.zeros((0, 2)), f_target=4.0,
-                        f_sn=float(control.get("f_sn", 0.1)), completed=True)
+    m = compute_metrics(
+        s,
+        jumps,
+        np.zeros((0, 2)),
+        f_target=4.0,
+        f_sn=float(control.get("f_sn", 0.1)),
+        completed=True,
+    )
     mm = 1e3
     figs = {}
 
@@ -115,8 +129,9 @@ def make_report(path: str | Path, out: str | Path) -> Path:
     save("c_energy", fig)
 
     fig, a = plt.subplots(figsize=(6, 4), constrained_layout=True)
-    a.plot(s["t_s"], np.where(s["master_mode"] > 0, s["k_md"], np.nan) / 1e3,
-           drawstyle="steps-post")
+    a.plot(
+        s["t_s"], np.where(s["master_mode"] > 0, s["k_md"], np.nan) / 1e3, drawstyle="steps-post"
+    )
     a.set_xlabel("time (s)")
     a.set_ylabel("$k_{md}$ (N/mm)")
     a.set_title("(d) stiffness rendered by the master")
@@ -142,23 +157,29 @@ def make_report(path: str | Path, out: str | Path) -> Path:
         metrics["master_period_us_p99"] = float(np.percentile(dt, 99))
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     run = info["meta"].get("run", {})
-    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>"
-                   for k, v in metrics.items())
-    runrows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>"
-                      for k, v in run.items())
+    rows = "".join(
+        f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>"
+        for k, v in metrics.items()
+    )
+    runrows = "".join(
+        f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in run.items()
+    )
     imgs = "".join(
         f'<figure><img alt="{n}" src="data:image/png;base64,'
         f'{base64.b64encode(p.read_bytes()).decode()}"><figcaption>{n}</figcaption></figure>'
-        for n, p in figs.items())
-    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>ammt report: "
-            f"{html.escape(Path(path).name)}</title><style>body{{font-family:sans-serif;"
-            f"max-width:1100px;margin:auto}}table{{border-collapse:collapse}}td{{border:1px "
-            f"solid #ccc;padding:2px 8px}}img{{max-width:100%}}</style></head><body>"
-            f"<h1>{html.escape(Path(path).name)}</h1>"
-            f"<p>{'complete log' if info['complete'] else 'log cut off (recovered part)'}"
-            f"; stability verdict: <b>{'stable' if m.stable else 'UNSTABLE'}</b> "
-            f"(definition in bridge/control/metrics.py)</p>"
-            f"<h2>Run</h2><table>{runrows}</table><h2>Metrics</h2><table>{rows}</table>"
-            f"<h2>Figures</h2>{imgs}</body></html>")
+        for n, p in figs.items()
+    )
+    page = (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>ammt report: "
+        f"{html.escape(Path(path).name)}</title><style>body{{font-family:sans-serif;"
+        f"max-width:1100px;margin:auto}}table{{border-collapse:collapse}}td{{border:1px "
+        f"solid #ccc;padding:2px 8px}}img{{max-width:100%}}</style></head><body>"
+        f"<h1>{html.escape(Path(path).name)}</h1>"
+        f"<p>{'complete log' if info['complete'] else 'log cut off (recovered part)'}"
+        f"; stability verdict: <b>{'stable' if m.stable else 'UNSTABLE'}</b> "
+        f"(definition in bridge/control/metrics.py)</p>"
+        f"<h2>Run</h2><table>{runrows}</table><h2>Metrics</h2><table>{rows}</table>"
+        f"<h2>Figures</h2>{imgs}</body></html>"
+    )
     (out / "index.html").write_text(page)
     return out / "index.html"

@@ -24,6 +24,7 @@ MASTER_OUTPUTS = ("f_m", "f_md", "jump", "mode", "k_md", "x_ref", "E_m")
 SLAVE_OUTPUTS = ("x_sd", "mode", "k", "segment")
 """The fields of each tick record that the station computes (the rest are its inputs)."""
 
+
 def _close(a: float, b: float) -> float:
     """|a - b|, with NaN equal to NaN (no jump recorded and none computed)."""
     if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
@@ -54,8 +55,10 @@ class _Comparison:
 def _params(meta: dict[str, dict[str, str]], role: str) -> tuple[ControlParams, float, int, int]:
     m = meta.get(f"control.{role}")
     if m is None:
-        raise ValueError(f"the log has no control.{role} metadata: not an ammt log of a "
-                         f"{role} (or written by an older version)")
+        raise ValueError(
+            f"the log has no control.{role} metadata: not an ammt log of a "
+            f"{role} (or written by an older version)"
+        )
     p = json.loads(m["params"])
     p["normal"] = tuple(p["normal"])
     return ControlParams(**p), float(m["dt"]), int(m["boot"]), int(m.get("send_every", 1))
@@ -112,12 +115,25 @@ def resim(path: str | Path) -> dict[str, Any]:
             rec: MasterTick | SlaveTick
             if isinstance(st, MasterStation):
                 assert msg is None or isinstance(msg, SlaveToMaster)  # the master took s2m
-                rec = st.tick(t, tuple(tk["p_m"]), tuple(tk["v_m"]), msg,
-                              tk["scale"], tk["phase"], tk["window"])
+                rec = st.tick(
+                    t,
+                    tuple(tk["p_m"]),
+                    tuple(tk["v_m"]),
+                    msg,
+                    tk["scale"],
+                    tk["phase"],
+                    tk["window"],
+                )
             else:
                 assert msg is None or isinstance(msg, MasterToSlave)  # the slave took m2s
-                rec = st.tick(t, tuple(tk["p_s"]), tk["f_e"], msg,
-                              master_silent=tk["holding"], f_e_true=tk["f_e_true"])
+                rec = st.tick(
+                    t,
+                    tuple(tk["p_s"]),
+                    tk["f_e"],
+                    msg,
+                    master_silent=tk["holding"],
+                    f_e_true=tk["f_e_true"],
+                )
             for name in outputs:
                 note(name, _diff(getattr(rec, name), tk[name]), t)
             recorded = sent[role].get(t + offset, [])
@@ -126,9 +142,12 @@ def resim(path: str | Path) -> dict[str, Any]:
                 note(wire, float(mine != recorded), t)
             n_cmp += 1
         out["roles"][role] = {
-            "ticks": n_cmp, "max_diff": cmp.diffs, "messages_not_in_log": missing,
+            "ticks": n_cmp,
+            "max_diff": cmp.diffs,
+            "messages_not_in_log": missing,
             "identical": all(v == 0.0 for v in cmp.diffs.values()) and not missing,
-            "first_mismatch": cmp.first_mismatch}
+            "first_mismatch": cmp.first_mismatch,
+        }
     if not out["roles"]:
         raise ValueError(f"{path}: no /master/tick or /slave/tick channel to re-simulate")
     out["identical"] = all(r["identical"] for r in out["roles"].values())
@@ -136,19 +155,24 @@ def resim(path: str | Path) -> dict[str, Any]:
 
 
 def format_resim(r: dict[str, Any]) -> str:
-    lines = [f"{r['file']}: {'bit-identical' if r['identical'] else 'DIFFERS'}"
-             + ("" if r["complete"] else " (log cut off; compared what it holds)")]
+    lines = [
+        f"{r['file']}: {'bit-identical' if r['identical'] else 'DIFFERS'}"
+        + ("" if r["complete"] else " (log cut off; compared what it holds)")
+    ]
     for role, d in r["roles"].items():
-        lines.append(f"  {role}: {d['ticks']} ticks re-run, "
-                     f"{'identical' if d['identical'] else 'differs'}")
+        lines.append(
+            f"  {role}: {d['ticks']} ticks re-run, {'identical' if d['identical'] else 'differs'}"
+        )
         for name, v in d["max_diff"].items():
             lines.append(f"    max |diff| {name:10s} {v:.3g}")
         if d["messages_not_in_log"]:
-            lines.append(f"    {d['messages_not_in_log']} ticks took a message that is not "
-                         "in the log (recorded after the cut-off?)")
+            lines.append(
+                f"    {d['messages_not_in_log']} ticks took a message that is not "
+                "in the log (recorded after the cut-off?)"
+            )
         if d["first_mismatch"]:
             fm = d["first_mismatch"]
-            lines.append(f"    first mismatch: {fm['signal']} at t = {fm['t_ns']} ns "
-                         f"({fm['diff']:.3g})")
+            lines.append(
+                f"    first mismatch: {fm['signal']} at t = {fm['t_ns']} ns ({fm['diff']:.3g})"
+            )
     return "\n".join(lines)
-

@@ -25,9 +25,16 @@ from bridge.logs.writer import ChannelSpec, Recorder, _array_schema, wire_schema
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster, Vec3, WireMessage
 
 WIRE_TOPICS: dict[str, type[WireMessage]] = {
-    "/m2s/state": MasterToSlave, "/s2m/state": SlaveToMaster, "/s2m/telemetry": SlaveTelemetry}
-KEY_SUFFIX = {"/m2s/state": "m2s/state", "/s2m/state": "s2m/state",
-              "/s2m/telemetry": "s2m/telemetry"}
+    "/m2s/state": MasterToSlave,
+    "/s2m/state": SlaveToMaster,
+    "/s2m/telemetry": SlaveTelemetry,
+}
+KEY_SUFFIX = {
+    "/m2s/state": "m2s/state",
+    "/s2m/state": "s2m/state",
+    "/s2m/telemetry": "s2m/telemetry",
+}
+
 
 def record_fields(cls: type) -> tuple[tuple[str, str], ...]:
     """(name, kind) of every field of a tick record dataclass, kind one of int, float, bool,
@@ -65,11 +72,19 @@ def jsonable(obj):
     return obj
 
 
-def control_metadata(rec: Recorder, role: str, params, dt: float, boot: int,
-                     send_every: int = 1) -> None:
+def control_metadata(
+    rec: Recorder, role: str, params, dt: float, boot: int, send_every: int = 1
+) -> None:
     """What `--resim` needs to rebuild a role's station (`bridge.control.station`)."""
-    rec.metadata(f"control.{role}", {"params": json.dumps(jsonable(params)), "dt": repr(dt),
-                                     "boot": str(boot), "send_every": str(send_every)})
+    rec.metadata(
+        f"control.{role}",
+        {
+            "params": json.dumps(jsonable(params)),
+            "dt": repr(dt),
+            "boot": str(boot),
+            "send_every": str(send_every),
+        },
+    )
 
 
 class SessionLog:
@@ -84,33 +99,46 @@ class SessionLog:
         key = (topic, direction + (role or self.role))
         if key not in self._ch:
             name, schema = wire_schema(WIRE_TOPICS[topic])
-            self._ch[key] = self.rec.channel(ChannelSpec(
-                topic, name, schema, metadata={"role": role or self.role,
-                                               "direction": direction}))
+            self._ch[key] = self.rec.channel(
+                ChannelSpec(
+                    topic,
+                    name,
+                    schema,
+                    metadata={"role": role or self.role, "direction": direction},
+                )
+            )
         return self._ch[key]
 
     def tx(self, topic: str, t_ns: int, payload: bytes, seq: int, role: str | None = None) -> None:
         self.rec.write(self.wire_channel(topic, "tx", role), t_ns, payload, t_ns, seq)
 
     def rx(self, topic: str, t_ns: int, payload: bytes, msg, role: str | None = None) -> None:
-        self.rec.write(self.wire_channel(topic, "rx", role), t_ns, payload, msg.t_send_ns,
-                       msg.seq)
+        self.rec.write(self.wire_channel(topic, "rx", role), t_ns, payload, msg.t_send_ns, msg.seq)
 
     def rejected(self, key: str, t_ns: int, payload: bytes, kind: str) -> None:
         ck = ("/rejected", key + kind)
         if ck not in self._ch:
-            self._ch[ck] = self.rec.channel(ChannelSpec(
-                "/rejected", "", b"", encoding="", schema_encoding="",
-                metadata={"role": self.role, "direction": "rx", "key": key, "kind": kind}))
+            self._ch[ck] = self.rec.channel(
+                ChannelSpec(
+                    "/rejected",
+                    "",
+                    b"",
+                    encoding="",
+                    schema_encoding="",
+                    metadata={"role": self.role, "direction": "rx", "key": key, "kind": kind},
+                )
+            )
         self.rec.write(self._ch[ck], t_ns, payload, t_ns, 0)
 
     def tap(self, topic: str, key: str, role: str | None = None):
         """An `Inbox` tap that records what arrives on `topic`."""
+
         def tap(data: bytes, now: int, msg, kind: str | None) -> None:
             if msg is None:
                 self.rejected(key, now, data, kind or "?")
             else:
                 self.rx(topic, now, data, msg, role)
+
         return tap
 
     def tick(self, topic: str, record: MasterTick | SlaveTick) -> None:
@@ -118,8 +146,13 @@ class SessionLog:
         key = (topic, "tick")
         if key not in self._ch:
             name, schema = tick_schema(topic)
-            self._ch[key] = self.rec.channel(ChannelSpec(
-                topic, name, schema, metadata={"role": topic.split("/")[1],
-                                               "direction": "local"}))
+            self._ch[key] = self.rec.channel(
+                ChannelSpec(
+                    topic,
+                    name,
+                    schema,
+                    metadata={"role": topic.split("/")[1], "direction": "local"},
+                )
+            )
         t_ns = record.t_ns
         self.rec.write(self._ch[key], t_ns, msgpack.packb(record.row()), t_ns, 0)

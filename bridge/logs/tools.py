@@ -20,31 +20,57 @@ def info(path: str | Path) -> dict:
     msgs, meta, complete = read_log(path)
     per: dict[tuple, list[int]] = defaultdict(list)
     for m in msgs:
-        per[(m.topic, m.metadata.get("role", ""), m.metadata.get("direction", ""),
-             m.metadata.get("kind", ""))].append(m.log_time)
+        per[
+            (
+                m.topic,
+                m.metadata.get("role", ""),
+                m.metadata.get("direction", ""),
+                m.metadata.get("kind", ""),
+            )
+        ].append(m.log_time)
     t0 = min((m.log_time for m in msgs), default=0)
     t1 = max((m.log_time for m in msgs), default=0)
     channels = []
     for (topic, role, direction, kind), times in sorted(per.items()):
         span = (max(times) - min(times)) * 1e-9
-        channels.append({"topic": topic, "role": role, "direction": direction,
-                         **({"kind": kind} if kind else {}), "messages": len(times),
-                         "rate_hz": (len(times) - 1) / span if span > 0 else None})
-    return {"file": str(path), "complete": complete, "messages": len(msgs),
-            "duration_s": (t1 - t0) * 1e-9, "start_ns": t0, "end_ns": t1,
-            "channels": channels, "metadata": sorted(meta)}
+        channels.append(
+            {
+                "topic": topic,
+                "role": role,
+                "direction": direction,
+                **({"kind": kind} if kind else {}),
+                "messages": len(times),
+                "rate_hz": (len(times) - 1) / span if span > 0 else None,
+            }
+        )
+    return {
+        "file": str(path),
+        "complete": complete,
+        "messages": len(msgs),
+        "duration_s": (t1 - t0) * 1e-9,
+        "start_ns": t0,
+        "end_ns": t1,
+        "channels": channels,
+        "metadata": sorted(meta),
+    }
 
 
 def format_info(d: dict) -> str:
-    lines = [f"file:      {d['file']}",
-             f"complete:  {'yes' if d['complete'] else 'NO (cut off: use ammt log recover)'}",
-             f"messages:  {d['messages']}", f"duration:  {d['duration_s']:.3f} s",
-             f"metadata:  {', '.join(d['metadata'])}", "channels:"]
+    lines = [
+        f"file:      {d['file']}",
+        f"complete:  {'yes' if d['complete'] else 'NO (cut off: use ammt log recover)'}",
+        f"messages:  {d['messages']}",
+        f"duration:  {d['duration_s']:.3f} s",
+        f"metadata:  {', '.join(d['metadata'])}",
+        "channels:",
+    ]
     for c in d["channels"]:
         rate = f"{c['rate_hz']:9.1f} Hz" if c["rate_hz"] else "        -   "
         extra = f" [{c['kind']}]" if c.get("kind") else ""
-        lines.append(f"  {c['topic']:18s} {c['role']:7s} {c['direction']:6s} "
-                     f"{c['messages']:9d} msgs {rate}{extra}")
+        lines.append(
+            f"  {c['topic']:18s} {c['role']:7s} {c['direction']:6s} "
+            f"{c['messages']:9d} msgs {rate}{extra}"
+        )
     return "\n".join(lines)
 
 
@@ -70,12 +96,16 @@ def recover(path: str | Path, out: str | Path) -> dict:
                     sid[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
                 elif isinstance(rec, Channel):
                     channels[rec.id] = rec
-                    cid[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
-                                                     sid.get(rec.schema_id, 0),
-                                                     dict(rec.metadata))
+                    cid[rec.id] = w.register_channel(
+                        rec.topic,
+                        rec.message_encoding,
+                        sid.get(rec.schema_id, 0),
+                        dict(rec.metadata),
+                    )
                 elif isinstance(rec, Message):
-                    w.add_message(cid[rec.channel_id], rec.log_time, rec.data,
-                                  rec.publish_time, rec.sequence)
+                    w.add_message(
+                        cid[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence
+                    )
                     n_msgs += 1
                 elif isinstance(rec, Metadata):
                     w.add_metadata(rec.name, dict(rec.metadata))
@@ -86,12 +116,22 @@ def recover(path: str | Path, out: str | Path) -> dict:
 
 
 def _object_schema(title: str, fields) -> bytes:
-    types = {"int": {"type": "integer"}, "float": {"type": "number"},
-             "bool": {"type": "boolean"},
-             "vec3": {"type": "object", "properties": {
-                 "x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}}}}
-    return json.dumps({"title": title, "type": "object",
-                       "properties": {n: types[k] for n, k in fields}}).encode()
+    types = {
+        "int": {"type": "integer"},
+        "float": {"type": "number"},
+        "bool": {"type": "boolean"},
+        "vec3": {
+            "type": "object",
+            "properties": {
+                "x": {"type": "number"},
+                "y": {"type": "number"},
+                "z": {"type": "number"},
+            },
+        },
+    }
+    return json.dumps(
+        {"title": title, "type": "object", "properties": {n: types[k] for n, k in fields}}
+    ).encode()
 
 
 def _as_object(fields: Iterable[tuple[str, str]], values: Sequence[Any]) -> dict[str, Any]:
@@ -120,9 +160,9 @@ def export_foxglove(path: str | Path, out: str | Path) -> dict:
         if m.topic in WIRE_TOPICS:
             cls = WIRE_TOPICS[m.topic]
             fields = [("schema_version", "int"), ("tag", "int")] + [
-                (n, k) for n, k, _, _ in cls.SPEC]
-            topic = f"/{m.metadata.get('role', 'bus')}/{m.metadata.get('direction', '')}" \
-                    f"{m.topic}"
+                (n, k) for n, k, _, _ in cls.SPEC
+            ]
+            topic = f"/{m.metadata.get('role', 'bus')}/{m.metadata.get('direction', '')}{m.topic}"
             title = f"ammt.{cls.__name__}"
         elif m.topic in TICKS:
             fields = list(TICKS[m.topic])
@@ -131,8 +171,9 @@ def export_foxglove(path: str | Path, out: str | Path) -> dict:
             continue
         key = (topic, title)
         if key not in chans:
-            chans[key] = rec.channel(ChannelSpec(topic, title, _object_schema(title, fields),
-                                                 encoding="json"))
+            chans[key] = rec.channel(
+                ChannelSpec(topic, title, _object_schema(title, fields), encoding="json")
+            )
         obj = _as_object(fields, msgpack.unpackb(m.data))
         rec.write(chans[key], m.log_time, json.dumps(obj).encode(), m.publish_time, m.sequence)
         counts[topic] += 1

@@ -34,19 +34,27 @@ log = logging.getLogger("ammt.recorder")
 
 def _array_schema(title: str, fields: list[tuple[str, str]]) -> bytes:
     types: dict[str, dict[str, Any]] = {
-        "int": {"type": "integer"}, "float": {"type": "number"}, "bool": {"type": "boolean"},
-        "vec3": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}}
-    items: list[dict[str, Any]] = [{"title": "schema_version", "type": "integer"},
-                                   {"title": "tag", "type": "integer"}]
+        "int": {"type": "integer"},
+        "float": {"type": "number"},
+        "bool": {"type": "boolean"},
+        "vec3": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+    }
+    items: list[dict[str, Any]] = [
+        {"title": "schema_version", "type": "integer"},
+        {"title": "tag", "type": "integer"},
+    ]
     items += [{"title": name, **types[kind]} for name, kind in fields]
-    return json.dumps({"title": title, "type": "array", "prefixItems": items,
-                       "items": False}).encode()
+    return json.dumps(
+        {"title": title, "type": "array", "prefixItems": items, "items": False}
+    ).encode()
 
 
 def wire_schema(cls: type[WireMessage]) -> tuple[str, bytes]:
     """The jsonschema of a wire message class (`bridge.wire.messages`)."""
-    return (f"ammt.{cls.__name__}",
-            _array_schema(cls.__name__, [(n, k) for n, k, _, _ in cls.SPEC]))
+    return (
+        f"ammt.{cls.__name__}",
+        _array_schema(cls.__name__, [(n, k) for n, k, _, _ in cls.SPEC]),
+    )
 
 
 @dataclass
@@ -65,31 +73,45 @@ _STOP = object()
 class Recorder:
     """An MCAP file written on its own thread. `channel()` and `write()` are thread-safe."""
 
-    def __init__(self, path: str | Path, flush_s: float = 1.0, profile: str = "ammt",
-                 compression: str = "zstd", clock_offset_ns: int | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        flush_s: float = 1.0,
+        profile: str = "ammt",
+        compression: str = "zstd",
+        clock_offset_ns: int | None = None,
+    ) -> None:
         """clock_offset_ns: added to every time on disk; None: Unix time minus the
         monotonic clock, now (0 for the simulator's virtual time)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.flush_s = flush_s
-        self.clock_offset_ns = (time.time_ns() - time.monotonic_ns() if clock_offset_ns is None
-                                else clock_offset_ns)
+        self.clock_offset_ns = (
+            time.time_ns() - time.monotonic_ns() if clock_offset_ns is None else clock_offset_ns
+        )
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._channels: dict[str, int] = {}
         self.written = 0
         self._fh = open(self.path, "wb")
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE}[compression]
+        comp = {
+            "zstd": CompressionType.ZSTD,
+            "lz4": CompressionType.LZ4,
+            "none": CompressionType.NONE,
+        }[compression]
         self._writer = Writer(self._fh, compression=comp)
         self._writer.start(profile=profile, library=f"ammt {__version__}")
         self._closed = False
         self.error: str | None = None
         self._thread = threading.Thread(target=self._run, name="ammt-recorder", daemon=True)
         self._thread.start()
-        self.metadata("clock", {
-            "log_time": "CLOCK_MONOTONIC ns + monotonic_to_unix_offset_ns",
-            "monotonic_to_unix_offset_ns": str(self.clock_offset_ns)})
+        self.metadata(
+            "clock",
+            {
+                "log_time": "CLOCK_MONOTONIC ns + monotonic_to_unix_offset_ns",
+                "monotonic_to_unix_offset_ns": str(self.clock_offset_ns),
+            },
+        )
 
     def channel(self, spec: ChannelSpec) -> int:
         """Register a channel (once per topic and direction); returns its handle."""
@@ -102,8 +124,9 @@ class Recorder:
             self._q.put(("channel", h, spec))
         return h
 
-    def write(self, ch: int, log_time_ns: int, data: bytes, publish_time_ns: int,
-              sequence: int = 0) -> None:
+    def write(
+        self, ch: int, log_time_ns: int, data: bytes, publish_time_ns: int, sequence: int = 0
+    ) -> None:
         """Queue one message (times in monotonic ns; shifted to Unix time on disk)."""
         if self.error is None:  # a dead writer would let the queue grow without bound
             self._q.put((ch, log_time_ns, data, publish_time_ns, sequence))
@@ -144,11 +167,14 @@ class Recorder:
                     _, h, spec = item
                     if spec.schema_name not in schemas:
                         schemas[spec.schema_name] = w.register_schema(
-                            spec.schema_name, spec.schema_encoding, spec.schema)
-                    ids[h] = w.register_channel(spec.topic, spec.encoding,
-                                                schemas[spec.schema_name],
-                                                {k: str(v) for k, v in
-                                                 (spec.metadata or {}).items()})
+                            spec.schema_name, spec.schema_encoding, spec.schema
+                        )
+                    ids[h] = w.register_channel(
+                        spec.topic,
+                        spec.encoding,
+                        schemas[spec.schema_name],
+                        {k: str(v) for k, v in (spec.metadata or {}).items()},
+                    )
                 else:
                     w.add_metadata(item[1], item[2])
             if time.monotonic() >= next_flush:

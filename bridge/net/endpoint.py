@@ -26,8 +26,15 @@ class Endpoint:
     `with` block (or `close()`) undeclares everything and closes the session, which a
     process with callback subscribers must do to exit."""
 
-    def __init__(self, role: str, tc: TransportConfig, out_key: str, link: LinkSettings,
-                 status, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        role: str,
+        tc: TransportConfig,
+        out_key: str,
+        link: LinkSettings,
+        status,
+        seed: int | None = None,
+    ) -> None:
         self.role = role
         self.keys = Keys(tc.pair)
         self.session = open_session(tc)
@@ -40,8 +47,9 @@ class Endpoint:
             self.roles.declare()
         except zenoh.ZError as e:
             self.session.close()
-            raise TransportError(f"cannot declare the {role}'s keys under "
-                                 f"{self.keys.root}: {e}") from None
+            raise TransportError(
+                f"cannot declare the {role}'s keys under {self.keys.root}: {e}"
+            ) from None
         except Exception:
             self.session.close()
             raise
@@ -61,7 +69,8 @@ class Endpoint:
             if time.monotonic() > t_end:
                 raise TransportError(
                     f"no {peer} answered on {self.keys.alive(peer)} within {timeout_s:g} s "
-                    f"(is `ammt {peer}` running with the same pair and endpoints?)")
+                    f"(is `ammt {peer}` running with the same pair and endpoints?)"
+                )
             time.sleep(0.05)
 
     def query_status(self, peer: str) -> dict | None:

@@ -120,8 +120,12 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
 
 def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     return session.declare_publisher(
-        key, encoding=zenoh.Encoding(ENCODING), express=True,
-        priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.DROP)
+        key,
+        encoding=zenoh.Encoding(ENCODING),
+        express=True,
+        priority=zenoh.Priority.REAL_TIME,
+        congestion_control=zenoh.CongestionControl.DROP,
+    )
 
 
 class Inbox(Generic[T]):
@@ -133,8 +137,9 @@ class Inbox(Generic[T]):
     same machine's monotonic clock (one-machine runs), otherwise only its changes mean much.
     """
 
-    def __init__(self, cls: type[T], name: str, clock: Clock | None = None,
-                 keep: int = 200_000) -> None:
+    def __init__(
+        self, cls: type[T], name: str, clock: Clock | None = None, keep: int = 200_000
+    ) -> None:
         self.cls: type[T] = cls
         self.name = name
         self.clock = clock or WallClock()
@@ -177,8 +182,11 @@ class Inbox(Generic[T]):
             self.rejected[kind] += 1
             first = self.rejected[kind] == 1
         if first:
-            log.warning("%s: rejected a message (%s); further rejects of this kind are only "
-                        "counted", self.name, detail)
+            log.warning(
+                "%s: rejected a message (%s); further rejects of this kind are only counted",
+                self.name,
+                detail,
+            )
 
     def take(self) -> T | None:
         """The newest message since the last take, or None."""
@@ -202,11 +210,15 @@ class Inbox(Generic[T]):
         """Counters, and delay percentiles over the last `window` messages (None: all kept;
         the services use that only at exit: it costs milliseconds on a long run)."""
         d = self.delays_ms(window)
-        p50, p99 = (np.percentile(d, [50, 99]).tolist() if len(d) else (None, None))
+        p50, p99 = np.percentile(d, [50, 99]).tolist() if len(d) else (None, None)
         with self._lock:
-            return {"received": self.received, "rejected": dict(self.rejected),
-                    "rejected_total": sum(self.rejected.values()),
-                    "delay_ms_p50": p50, "delay_ms_p99": p99}
+            return {
+                "received": self.received,
+                "rejected": dict(self.rejected),
+                "rejected_total": sum(self.rejected.values()),
+                "delay_ms_p50": p50,
+                "delay_ms_p99": p99,
+            }
 
 
 class ShimPump:
@@ -214,8 +226,14 @@ class ShimPump:
     and a thread publishes each one when the shim releases it. With nothing to delay (the
     message is due at once) it is published in the caller's thread, with no hand-over."""
 
-    def __init__(self, put: Callable[[bytes], None], settings: LinkSettings | None = None,
-                 clock: Clock | None = None, seed: int | None = None, name: str = "link") -> None:
+    def __init__(
+        self,
+        put: Callable[[bytes], None],
+        settings: LinkSettings | None = None,
+        clock: Clock | None = None,
+        seed: int | None = None,
+        name: str = "link",
+    ) -> None:
         self.put = put
         self.clock = clock or WallClock()
         self.shim: LinkShim[bytes] = LinkShim(settings, seed=seed)

@@ -19,9 +19,12 @@ from bridge.net.endpoint import Endpoint
 
 
 def setup_logging(role: str, verbose: bool = False) -> logging.Logger:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
-                        format=f"ammt-{role} %(asctime)s %(levelname)s %(message)s",
-                        datefmt="%H:%M:%S")
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        stream=sys.stderr,
+        format=f"ammt-{role} %(asctime)s %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+    )
     return logging.getLogger(f"ammt.{role}")
 
 
@@ -53,10 +56,19 @@ def open_session_log(path: Path | None, role: str, cfg, boot: int):
     from bridge.logs.writer import Recorder
 
     rec = Recorder(path)
-    rec.metadata("run", {
-        "role": role, "pair": cfg.transport.pair, "scheme": cfg.control.scheme.value,
-        "seed": cfg.sim.seed, "boot": boot, "ammt": __version__,
-        "python": platform.python_version(), "zenoh": zenoh_version()})
+    rec.metadata(
+        "run",
+        {
+            "role": role,
+            "pair": cfg.transport.pair,
+            "scheme": cfg.control.scheme.value,
+            "seed": cfg.sim.seed,
+            "boot": boot,
+            "ammt": __version__,
+            "python": platform.python_version(),
+            "zenoh": zenoh_version(),
+        },
+    )
     rec.metadata("config", {"json": json.dumps(jsonable(cfg))})
     return rec, SessionLog(rec, role)
 
@@ -87,16 +99,26 @@ class ServiceBase:
     tick_topic = ""
     """This role's tick channel (/master/tick, /slave/tick)."""
 
-    def __init__(self, cfg, out: Path | None, log_path: Path | None, rate_hz: float,
-                 station_cls, rx_cls, spin_us: float = 200.0, send_every: int = 1) -> None:
+    def __init__(
+        self,
+        cfg,
+        out: Path | None,
+        log_path: Path | None,
+        rate_hz: float,
+        station_cls,
+        rx_cls,
+        spin_us: float = 200.0,
+        send_every: int = 1,
+    ) -> None:
         from bridge.net.transport import Inbox
         from bridge.services.loop import PeriodicLoop
 
         self.cfg, self.out, self.log_path = cfg, out, log_path
         self.boot = new_boot_id()
         self.loop = PeriodicLoop(rate_hz, spin_us=spin_us)
-        self.station = station_cls(cfg.control, 1.0 / rate_hz, boot=self.boot,
-                                   send_every=send_every)
+        self.station = station_cls(
+            cfg.control, 1.0 / rate_hz, boot=self.boot, send_every=send_every
+        )
         self.ctrl = self.station.ctrl
         self.send_every = send_every
         self.wd = cfg.watchdog.make()
@@ -117,10 +139,17 @@ class ServiceBase:
         try:
             self.rec, self.slog = open_session_log(self.log_path, self.role, cfg, self.boot)
             if self.slog is not None:
-                control_metadata(self.rec, self.role, cfg.control, 1.0 / self.rate_hz,
-                                 self.boot, send_every=self.send_every)
-                self.inbox.taps.append(self.slog.tap(
-                    self.rx_topic, f"ammt/{cfg.transport.pair}{self.rx_topic}"))
+                control_metadata(
+                    self.rec,
+                    self.role,
+                    cfg.control,
+                    1.0 / self.rate_hz,
+                    self.boot,
+                    send_every=self.send_every,
+                )
+                self.inbox.taps.append(
+                    self.slog.tap(self.rx_topic, f"ammt/{cfg.transport.pair}{self.rx_topic}")
+                )
             return self._run(stop)
         finally:
             self.state = "stopped"
@@ -148,12 +177,23 @@ class ServiceBase:
         """full: statistics over the whole run (the end-of-run summary), else over a recent
         window (cheap enough for status queries and telemetry)."""
         w = {"window": None} if full else {}
-        out = {"role": self.role, "pair": self.cfg.transport.pair, "state": self.state,
-               "scheme": self.cfg.control.scheme.value, "boot": self.boot,
-               "mode": self.ctrl.mode.name, "loop": self.loop.stats(**w), "sent": self.sent,
-               self.inbox.name: self.inbox.stats(**w), "stale": self.ctrl.rejected_stale,
-               "watchdog": {"tripped": self.wd.tripped, "events": self.wd.events,
-                            "scale": self.wd.scale}}
+        out = {
+            "role": self.role,
+            "pair": self.cfg.transport.pair,
+            "state": self.state,
+            "scheme": self.cfg.control.scheme.value,
+            "boot": self.boot,
+            "mode": self.ctrl.mode.name,
+            "loop": self.loop.stats(**w),
+            "sent": self.sent,
+            self.inbox.name: self.inbox.stats(**w),
+            "stale": self.ctrl.rejected_stale,
+            "watchdog": {
+                "tripped": self.wd.tripped,
+                "events": self.wd.events,
+                "scale": self.wd.scale,
+            },
+        }
         if self.endpoint is not None:
             out["link"] = self.endpoint.pump.settings.as_dict()
             out["link_counters"] = self.endpoint.pump.counters()
@@ -168,8 +208,9 @@ class ServiceBase:
         import csv
 
         self.out.mkdir(parents=True, exist_ok=True)
-        rows = (zip(*(series[c] for c in columns), strict=True) if isinstance(series, dict)
-                else series)
+        rows = (
+            zip(*(series[c] for c in columns), strict=True) if isinstance(series, dict) else series
+        )
         with open(self.out / "series.csv", "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(columns)

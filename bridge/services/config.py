@@ -38,8 +38,9 @@ class WatchdogConfig:
                 raise ValueError(f"{k} must be > 0")
 
     def make(self) -> ArrivalWatchdog:
-        return ArrivalWatchdog(int(self.timeout_ms * 1e6), int(self.ramp_ms * 1e6),
-                               int(self.resume_ms * 1e6))
+        return ArrivalWatchdog(
+            int(self.timeout_ms * 1e6), int(self.ramp_ms * 1e6), int(self.resume_ms * 1e6)
+        )
 
 
 @dataclass
@@ -101,7 +102,8 @@ class MasterServiceConfig:
     master: MasterLoopConfig = field(default_factory=MasterLoopConfig)
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
     transport: TransportConfig = field(
-        default_factory=lambda: TransportConfig(connect=(DEFAULT_ENDPOINT,)))
+        default_factory=lambda: TransportConfig(connect=(DEFAULT_ENDPOINT,))
+    )
     link: LinkSettings = field(default_factory=LinkSettings)
     control: ControlParams = field(default_factory=ControlParams)
     device: DriverConfig = field(default_factory=DriverConfig)
@@ -114,7 +116,8 @@ class SlaveServiceConfig:
     slave: SlaveLoopConfig = field(default_factory=SlaveLoopConfig)
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
     transport: TransportConfig = field(
-        default_factory=lambda: TransportConfig(listen=(DEFAULT_ENDPOINT,)))
+        default_factory=lambda: TransportConfig(listen=(DEFAULT_ENDPOINT,))
+    )
     link: LinkSettings = field(default_factory=LinkSettings)
     control: ControlParams = field(default_factory=ControlParams)
     robot: DriverConfig = field(default_factory=DriverConfig)
@@ -127,8 +130,12 @@ class SlaveServiceConfig:
 STANDIN_KEYS = {"fri", "netft", "send_period_ms", "noise_std"}
 
 TABLES = {
-    "master": MasterLoopConfig, "slave": SlaveLoopConfig, "watchdog": WatchdogConfig,
-    "transport": TransportConfig, "link": LinkSettings, "control": ControlParams,
+    "master": MasterLoopConfig,
+    "slave": SlaveLoopConfig,
+    "watchdog": WatchdogConfig,
+    "transport": TransportConfig,
+    "link": LinkSettings,
+    "control": ControlParams,
     "sim": SimWorldConfig,
 }
 
@@ -140,18 +147,19 @@ def structural_driver_config(kind: str, table: dict[str, Any]) -> DriverConfig:
     name = table.pop("driver", "sim")
     if not isinstance(name, str):
         raise ValueError(f"[{kind}] driver must be a string, got {name!r}")
-    return DriverConfig(name, {k: tuple(v) if isinstance(v, list) else v
-                               for k, v in table.items()})
+    return DriverConfig(name, {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
 
 
 ServiceConfig = TypeVar("ServiceConfig", MasterServiceConfig, SlaveServiceConfig)
 
 
 def load_service_config(
-        kind: type[ServiceConfig], path: str | Path | None,
-        overrides: dict[str, dict[str, Any]] | None = None,
-        driver_config: Callable[[str, dict[str, Any]], DriverConfig] | None = None,
-        check_subject: Callable[[dict[str, Any], str], object] | None = None) -> ServiceConfig:
+    kind: type[ServiceConfig],
+    path: str | Path | None,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    driver_config: Callable[[str, dict[str, Any]], DriverConfig] | None = None,
+    check_subject: Callable[[dict[str, Any], str], object] | None = None,
+) -> ServiceConfig:
     """Load a master or slave config: file tables, then `overrides` ({table: {key: v}}).
 
     `driver_config` validates a `[device]`/`[robot]`/`[sensor]` table (default: its shape
@@ -163,8 +171,9 @@ def load_service_config(
     allowed = [f for f in kind.__dataclass_fields__]
     unknown = set(doc) - set(allowed)
     if unknown:
-        raise ConfigError(f"{where}: unknown table(s) {', '.join(sorted(unknown))}; allowed: "
-                          f"{', '.join(allowed)}")
+        raise ConfigError(
+            f"{where}: unknown table(s) {', '.join(sorted(unknown))}; allowed: {', '.join(allowed)}"
+        )
     defaults = kind()
     values: dict[str, Any] = {}
     for name in allowed:
@@ -178,8 +187,10 @@ def load_service_config(
         if name == "standins":
             bad = set(table) - STANDIN_KEYS
             if bad:
-                raise ConfigError(f"{where} [standins]: unknown key(s) {', '.join(sorted(bad))}; "
-                                  f"allowed: {', '.join(sorted(STANDIN_KEYS))}")
+                raise ConfigError(
+                    f"{where} [standins]: unknown key(s) {', '.join(sorted(bad))}; "
+                    f"allowed: {', '.join(sorted(STANDIN_KEYS))}"
+                )
             values[name] = table
             continue
         if not table:

@@ -55,11 +55,17 @@ class PeriodicLoop:
         lat = np.fromiter(src, dtype=float) / 1e3
         now = time.monotonic_ns()
         elapsed = (now - self.t0_ns) * 1e-9 if self.t0_ns else 0.0
-        out = {"rate_hz_set": 1e9 / self.period_ns, "ticks": self.ticks,
-               "rate_hz": self.ticks / elapsed if elapsed > 0 else 0.0,
-               "overruns": self.overruns}
+        out = {
+            "rate_hz_set": 1e9 / self.period_ns,
+            "ticks": self.ticks,
+            "rate_hz": self.ticks / elapsed if elapsed > 0 else 0.0,
+            "overruns": self.overruns,
+        }
         if len(lat):
             p50, p99 = np.percentile(lat, [50, 99])
-            out.update(lateness_us_p50=float(p50), lateness_us_p99=float(p99),
-                       lateness_us_max=float(lat.max()))
+            out.update(
+                lateness_us_p50=float(p50),
+                lateness_us_p99=float(p99),
+                lateness_us_max=float(lat.max()),
+            )
         return out

@@ -28,8 +28,22 @@ from devices.interfaces import HapticDevice
 
 log = logging.getLogger("ammt.master")
 
-COLUMNS = ("t_s", "x_m", "f_m", "f_md", "k_md", "x_ref", "E_m", "master_mode", "phase",
-           "window", "watchdog_scale", "f_e", "x_s", "slave_mode")
+COLUMNS = (
+    "t_s",
+    "x_m",
+    "f_m",
+    "f_md",
+    "k_md",
+    "x_ref",
+    "E_m",
+    "master_mode",
+    "phase",
+    "window",
+    "watchdog_scale",
+    "f_e",
+    "x_s",
+    "slave_mode",
+)
 
 
 class MasterService(ServiceBase):
@@ -38,15 +52,26 @@ class MasterService(ServiceBase):
     tx_topic = "/m2s/state"
     tick_topic = "/master/tick"
 
-    def __init__(self, cfg: MasterServiceConfig, make_device: Callable[[], HapticDevice],
-                 out: Path | None = None, log_path: Path | None = None) -> None:
+    def __init__(
+        self,
+        cfg: MasterServiceConfig,
+        make_device: Callable[[], HapticDevice],
+        out: Path | None = None,
+        log_path: Path | None = None,
+    ) -> None:
         """`make_device` builds the (unopened) haptic device; the app's registry knows which
         (`bridge.app.registry.make_haptic`)."""
         self.make_device = make_device
-        super().__init__(cfg, out, log_path, cfg.master.rate_hz, MasterStation,
-                         SlaveToMaster, spin_us=cfg.master.spin_us,
-                         send_every=max(1, int(round(cfg.master.rate_hz
-                                                     / cfg.master.m2s_rate_hz))))
+        super().__init__(
+            cfg,
+            out,
+            log_path,
+            cfg.master.rate_hz,
+            MasterStation,
+            SlaveToMaster,
+            spin_us=cfg.master.spin_us,
+            send_every=max(1, int(round(cfg.master.rate_hz / cfg.master.m2s_rate_hz))),
+        )
         self.s2m_log: list[tuple[int, int, float, float, int]] = []
         self.inbox.listeners.append(self._record_s2m)
         self.t0_ns: int | None = None
@@ -55,14 +80,28 @@ class MasterService(ServiceBase):
         self.f_target = TASKS[cfg.sim.task]().f_target if cfg.sim.task in TASKS else F_TARGET
 
     def _record_s2m(self, msg: SlaveToMaster, t_arrival: int) -> None:
-        self.s2m_log.append((msg.t_send_ns, t_arrival, msg.f_e,
-                             along(self.cfg.control.normal, msg.x_s), msg.slave_mode))
+        self.s2m_log.append(
+            (
+                msg.t_send_ns,
+                t_arrival,
+                msg.f_e,
+                along(self.cfg.control.normal, msg.x_s),
+                msg.slave_mode,
+            )
+        )
 
     def status(self, full: bool = False) -> dict:
         c = self.ctrl
         out = self.base_status(full)
-        out.update({"f_m": c.f_m * self.wd.scale, "f_md": c.f_md, "k_md": c.model.k,
-                    "model_updates": len(self.station.jumps), "t0_ns": self.t0_ns})
+        out.update(
+            {
+                "f_m": c.f_m * self.wd.scale,
+                "f_md": c.f_md,
+                "k_md": c.model.k,
+                "model_updates": len(self.station.jumps),
+                "t0_ns": self.t0_ns,
+            }
+        )
         return out
 
     def _run(self, stop: threading.Event) -> dict:
@@ -71,9 +110,17 @@ class MasterService(ServiceBase):
         try:
             # the device first: a missing device is reported at once, not after the wait
             # for the slave; its forces stay off until the loop runs
-            with device, Endpoint(self.role, cfg.transport,
-                                  f"ammt/{cfg.transport.pair}/m2s/state", cfg.link,
-                                  self.status, seed=cfg.sim.seed) as ep:
+            with (
+                device,
+                Endpoint(
+                    self.role,
+                    cfg.transport,
+                    f"ammt/{cfg.transport.pair}/m2s/state",
+                    cfg.link,
+                    self.status,
+                    seed=cfg.sim.seed,
+                ) as ep,
+            ):
                 self.endpoint = ep
                 try:
                     ep.subscribe(ep.keys.s2m, self.inbox.on_sample)
@@ -83,7 +130,8 @@ class MasterService(ServiceBase):
                     if peer and peer.get("scheme") != cfg.control.scheme.value:
                         raise TransportError(
                             f"scheme mismatch: master runs {cfg.control.scheme.value}, slave "
-                            f"runs {peer.get('scheme')}")
+                            f"runs {peer.get('scheme')}"
+                        )
                     device.enable_force(True)
                     try:
                         self._loop(device, ep, stop)
@@ -111,8 +159,12 @@ class MasterService(ServiceBase):
         i = 0
         t_done = None
         self.state = "running"
-        log.info("running %s at %g Hz, link %s", cfg.control.scheme.value, cfg.master.rate_hz,
-                 ep.pump.settings.as_dict())
+        log.info(
+            "running %s at %g Hz, link %s",
+            cfg.control.scheme.value,
+            cfg.master.rate_hz,
+            ep.pump.settings.as_dict(),
+        )
         t0 = None
         while not stop.is_set():
             now = loop.wait()
@@ -129,20 +181,42 @@ class MasterService(ServiceBase):
             scale = wd.step(now, inbox.last_arrival_ns)
             if wd.tripped != was_tripped:
                 if wd.tripped:
-                    log.warning("slave silent for %g ms: ramping the force to zero over %g ms",
-                                cfg.watchdog.timeout_ms, cfg.watchdog.ramp_ms)
+                    log.warning(
+                        "slave silent for %g ms: ramping the force to zero over %g ms",
+                        cfg.watchdog.timeout_ms,
+                        cfg.watchdog.ramp_ms,
+                    )
                 else:
-                    log.info("slave is back: ramping the force up over %g ms",
-                             cfg.watchdog.resume_ms)
-            phase, window = ((int(progress.phase), bool(progress.in_task_window))
-                             if progress is not None else (NO_PHASE, False))
+                    log.info(
+                        "slave is back: ramping the force up over %g ms", cfg.watchdog.resume_ms
+                    )
+            phase, window = (
+                (int(progress.phase), bool(progress.in_task_window))
+                if progress is not None
+                else (NO_PHASE, False)
+            )
             tk = st.tick(now, device.position(), device.velocity(), msg, scale, phase, window)
             device.set_force(st.force)
             self.publish(ep, now, tk)
             if i % rec_every == 0:
-                self.rows.append((
-                    now, ctrl.x_m, tk.f_m * scale, tk.f_md, tk.k_md, tk.x_ref, tk.E_m, tk.mode,
-                    phase, window, scale, f_e, x_s, slave_mode))
+                self.rows.append(
+                    (
+                        now,
+                        ctrl.x_m,
+                        tk.f_m * scale,
+                        tk.f_md,
+                        tk.k_md,
+                        tk.x_ref,
+                        tk.E_m,
+                        tk.mode,
+                        phase,
+                        window,
+                        scale,
+                        f_e,
+                        x_s,
+                        slave_mode,
+                    )
+                )
             i += 1
             if dur_ns and now - t0 >= dur_ns:
                 break
@@ -172,7 +246,13 @@ class MasterService(ServiceBase):
             series["x_s"] = np.interp(t_ns, s2m[order, 0], s2m[order, 3])
         jumps = np.array(self.station.jumps, dtype=float).reshape(-1, 2)
         resets = np.array(self.station.resets, dtype=float).reshape(-1, 2)
-        m = compute_metrics(series, jumps, resets, f_target=self.f_target,
-                            f_sn=self.cfg.control.f_sn, completed=self.task_done)
+        m = compute_metrics(
+            series,
+            jumps,
+            resets,
+            f_target=self.f_target,
+            f_sn=self.cfg.control.f_sn,
+            completed=self.task_done,
+        )
         summary["metrics"] = m.as_dict()
         return self.write_outputs(summary, COLUMNS, series)

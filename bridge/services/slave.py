@@ -33,29 +33,54 @@ class SlaveService(ServiceBase):
     tx_topic = "/s2m/state"
     tick_topic = "/slave/tick"
 
-    def __init__(self, cfg: SlaveServiceConfig,
-                 make_devices: Callable[[], tuple[Robot, ForceSensor]],
-                 out: Path | None = None, log_path: Path | None = None) -> None:
+    def __init__(
+        self,
+        cfg: SlaveServiceConfig,
+        make_devices: Callable[[], tuple[Robot, ForceSensor]],
+        out: Path | None = None,
+        log_path: Path | None = None,
+    ) -> None:
         """`make_devices` builds the (unopened) robot and the force sensor on it; the app's
         registry knows which (`bridge.app.registry.make_robot_and_sensor`)."""
         self.make_devices = make_devices
-        super().__init__(cfg, out, log_path, cfg.slave.rate_hz, SlaveStation,
-                         MasterToSlave, spin_us=cfg.slave.spin_us)
+        super().__init__(
+            cfg,
+            out,
+            log_path,
+            cfg.slave.rate_hz,
+            SlaveStation,
+            MasterToSlave,
+            spin_us=cfg.slave.spin_us,
+        )
         self.telemetry_sent = 0
 
     def status(self, full: bool = False) -> dict:
         c = self.ctrl
         out = self.base_status(full)
-        out.update({"f_e": c.f_e, "k": c.k, "segment": c.segment, "episode": c.episode,
-                    "holding": self.station.holding, "telemetry_sent": self.telemetry_sent})
+        out.update(
+            {
+                "f_e": c.f_e,
+                "k": c.k,
+                "segment": c.segment,
+                "episode": c.episode,
+                "holding": self.station.holding,
+                "telemetry_sent": self.telemetry_sent,
+            }
+        )
         return out
 
     def _run(self, stop: threading.Event) -> dict:
         cfg = self.cfg
         robot, sensor = self.make_devices()
         try:
-            with Endpoint(self.role, cfg.transport, f"ammt/{cfg.transport.pair}/s2m/state",
-                          cfg.link, self.status, seed=cfg.sim.seed + 1) as ep:
+            with Endpoint(
+                self.role,
+                cfg.transport,
+                f"ammt/{cfg.transport.pair}/s2m/state",
+                cfg.link,
+                self.status,
+                seed=cfg.sim.seed + 1,
+            ) as ep:
                 self.endpoint = ep
                 tele = control_publisher(ep.session, ep.keys.telemetry)
                 try:
@@ -72,8 +97,9 @@ class SlaveService(ServiceBase):
             self.state = "stopped"
         return self.finish()
 
-    def _loop(self, robot: Robot, sensor: ForceSensor, ep: Endpoint, tele,
-              stop: threading.Event) -> None:
+    def _loop(
+        self, robot: Robot, sensor: ForceSensor, ep: Endpoint, tele, stop: threading.Event
+    ) -> None:
         cfg = self.cfg
         st, wd, inbox, loop = self.station, self.wd, self.inbox, self.loop
         n = cfg.control.normal
@@ -85,8 +111,13 @@ class SlaveService(ServiceBase):
         i = 0
         t0 = None
         self.state = "running"
-        log.info("ready on ammt/%s (%s, %g Hz, link %s)", cfg.transport.pair,
-                 cfg.control.scheme.value, cfg.slave.rate_hz, ep.pump.settings.as_dict())
+        log.info(
+            "ready on ammt/%s (%s, %g Hz, link %s)",
+            cfg.transport.pair,
+            cfg.control.scheme.value,
+            cfg.slave.rate_hz,
+            ep.pump.settings.as_dict(),
+        )
         while not stop.is_set():
             now = loop.wait()
             if t0 is None:
@@ -96,12 +127,14 @@ class SlaveService(ServiceBase):
             msg = inbox.take()
             wd.step(now, inbox.last_arrival_ns)
             was_holding = st.holding
-            tk = st.tick(now, robot.position(), along(n, sensor.read()), msg,
-                         master_silent=wd.tripped)
+            tk = st.tick(
+                now, robot.position(), along(n, sensor.read()), msg, master_silent=wd.tripped
+            )
             if tk.holding:
                 if not was_holding:
-                    log.warning("master silent for %g ms: holding position",
-                                cfg.watchdog.timeout_ms)
+                    log.warning(
+                        "master silent for %g ms: holding position", cfg.watchdog.timeout_ms
+                    )
                     robot.hold()
             else:
                 if was_holding:
@@ -111,16 +144,33 @@ class SlaveService(ServiceBase):
             if i % tele_every == 0:
                 stats = self.inbox.stats()
                 ls = loop.stats()
-                t_msg = SlaveTelemetry(self.telemetry_sent + 1, now, ls["rate_hz"],
-                                       ls.get("lateness_us_p99", 0.0), stats["rejected_total"],
-                                       wd.tripped, stats["delay_ms_p50"] or 0.0, self.boot)
+                t_msg = SlaveTelemetry(
+                    self.telemetry_sent + 1,
+                    now,
+                    ls["rate_hz"],
+                    ls.get("lateness_us_p99", 0.0),
+                    stats["rejected_total"],
+                    wd.tripped,
+                    stats["delay_ms_p50"] or 0.0,
+                    self.boot,
+                )
                 payload = t_msg.to_wire()
                 tele.put(payload)
                 self.telemetry_sent += 1
                 if slog is not None:
                     slog.tx("/s2m/telemetry", now, payload, t_msg.seq)
-            self.rows.append(((now - t0) * 1e-9, along(n, tk.p_s), along(n, tk.x_sd), tk.f_e,
-                              tk.mode, tk.k, tk.segment, tk.holding))
+            self.rows.append(
+                (
+                    (now - t0) * 1e-9,
+                    along(n, tk.p_s),
+                    along(n, tk.x_sd),
+                    tk.f_e,
+                    tk.mode,
+                    tk.k,
+                    tk.segment,
+                    tk.holding,
+                )
+            )
             i += 1
             if dur_ns and now - t0 >= dur_ns:
                 break

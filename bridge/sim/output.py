@@ -72,18 +72,28 @@ def plot_run(result: SimResult, path: Path, title: str | None = None) -> Path:
     k = np.where(s["master_mode"] > 0, s["k_md"], np.nan)
     a.plot(t, k / 1e3, color="tab:purple", drawstyle="steps-post")
     if 0 < len(result.jumps) <= 150:  # more marks than that hide the force trace
-        ax[0, 0].plot(result.jumps[:, 0], np.interp(result.jumps[:, 0], t, s["f_m"]), "k|",
-                      ms=6, label="model updates")
+        ax[0, 0].plot(
+            result.jumps[:, 0],
+            np.interp(result.jumps[:, 0], t, s["f_m"]),
+            "k|",
+            ms=6,
+            label="model updates",
+        )
     a.set_xlabel("time (s)")
     a.set_ylabel("model stiffness $k_{md}$ (N/mm)")
     a.set_title("(d) estimated stiffness rendered by the master")
 
     m = result.metrics
     verdict = "stable" if m.stable else "UNSTABLE"
-    fig.suptitle(title or (
-        f"{c.scheme.value}, {c.task}, {c.env}, {c.delay_ms:g} ms one way, seed {c.seed}: "
-        f"{verdict}; max jump {m.max_force_jump_N:.3g} N, e_em {m.e_em:.3g}, "
-        f"e_te {m.e_te:.3g}"), fontsize=10)
+    fig.suptitle(
+        title
+        or (
+            f"{c.scheme.value}, {c.task}, {c.env}, {c.delay_ms:g} ms one way, seed {c.seed}: "
+            f"{verdict}; max jump {m.max_force_jump_N:.3g} N, e_em {m.e_em:.3g}, "
+            f"e_te {m.e_te:.3g}"
+        ),
+        fontsize=10,
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

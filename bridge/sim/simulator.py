@@ -30,8 +30,22 @@ from sim_backends.environments import Environment, make_environment
 from sim_backends.operator import Subject
 
 COLUMNS = (
-    "t_s", "x_m", "x_s", "x_m_tan", "x_s_tan", "f_m", "f_md", "f_e", "f_e_true", "k_md",
-    "x_ref", "E_m", "master_mode", "slave_mode", "phase", "window",
+    "t_s",
+    "x_m",
+    "x_s",
+    "x_m_tan",
+    "x_s_tan",
+    "f_m",
+    "f_md",
+    "f_e",
+    "f_e_true",
+    "k_md",
+    "x_ref",
+    "E_m",
+    "master_mode",
+    "slave_mode",
+    "phase",
+    "window",
 )
 """Recorded time series: normal coordinates (m), forces along the normal (N), the model
 stiffness (N/m) and reference point (m), master energy (J), modes, operator phase, and
@@ -98,8 +112,12 @@ class SimResult:
     def summary(self) -> dict:
         c = self.config
         out = {
-            "scheme": c.scheme.value, "task": c.task, "env": c.env, "delay_ms": c.delay_ms,
-            "duration_s": c.duration_s, "seed": c.seed,
+            "scheme": c.scheme.value,
+            "task": c.task,
+            "env": c.env,
+            "delay_ms": c.delay_ms,
+            "duration_s": c.duration_s,
+            "seed": c.seed,
         }
         out.update(self.metrics.as_dict())
         out["realtime_factor"] = round(self.realtime_factor, 2)
@@ -107,19 +125,31 @@ class SimResult:
         return out
 
 
-def _open_log(path, cfg: SimConfig, params: ControlParams, dt_m: float, dt_s: float,
-              m2s_every: int):
+def _open_log(
+    path, cfg: SimConfig, params: ControlParams, dt_m: float, dt_s: float, m2s_every: int
+):
     from bridge import __version__
     from bridge.logs.session import SessionLog, control_metadata, jsonable
     from bridge.logs.writer import Recorder
 
     rec = Recorder(path, clock_offset_ns=0)
     rec.metadata("clock", {"log_time": "virtual time of the simulator, ns from 0"})
-    rec.metadata("run", {"role": "sim", "scheme": cfg.scheme.value, "seed": cfg.seed,
-                         "task": cfg.task, "env": cfg.env, "delay_ms": cfg.delay_ms,
-                         "ammt": __version__})
-    rec.metadata("config", {"json": json.dumps(jsonable(
-        dataclasses.replace(cfg, environment=None, params=params)))})
+    rec.metadata(
+        "run",
+        {
+            "role": "sim",
+            "scheme": cfg.scheme.value,
+            "seed": cfg.seed,
+            "task": cfg.task,
+            "env": cfg.env,
+            "delay_ms": cfg.delay_ms,
+            "ammt": __version__,
+        },
+    )
+    rec.metadata(
+        "config",
+        {"json": json.dumps(jsonable(dataclasses.replace(cfg, environment=None, params=params)))},
+    )
     control_metadata(rec, "master", params, dt_m, 0, send_every=m2s_every)
     control_metadata(rec, "slave", params, dt_s, 0, send_every=1)
     return rec, SessionLog(rec, "master"), SessionLog(rec, "slave")
@@ -203,8 +233,9 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
         dev = station.device
         p_m, v_m = dev.p, dev.v
         if log_m is not None:
-            mtk = master_st.tick(t_master, p_m, v_m, msg, phase=int(operator.phase),
-                                 window=operator.in_task_window)
+            mtk = master_st.tick(
+                t_master, p_m, v_m, msg, phase=int(operator.phase), window=operator.in_task_window
+            )
             e_m = mtk.E_m
         else:
             e_m = master_st.step(t_master, p_m, v_m, msg)
@@ -222,12 +253,26 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
         if i_m % rec_every == 0:
             p_s = bot.p
             model = master.model
-            rows.append((
-                t_master * 1e-9, master.x_m, along(n, p_s), along(tan, p_m), along(tan, p_s),
-                master.f_m, master.f_md, slave.f_e, f_e_true, model.k, model.x_ref, e_m,
-                int(master.mode), int(slave.mode), int(operator.phase),
-                operator.in_task_window,
-            ))
+            rows.append(
+                (
+                    t_master * 1e-9,
+                    master.x_m,
+                    along(n, p_s),
+                    along(tan, p_m),
+                    along(tan, p_s),
+                    master.f_m,
+                    master.f_md,
+                    slave.f_e,
+                    f_e_true,
+                    model.k,
+                    model.x_ref,
+                    e_m,
+                    int(master.mode),
+                    int(slave.mode),
+                    int(operator.phase),
+                    operator.in_task_window,
+                )
+            )
         i_m += 1
         t_master += dt_m_ns
     wall = time.perf_counter() - wall0
@@ -240,7 +285,20 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
     series = {name: arr[:, i] for i, name in enumerate(COLUMNS)}
     jarr = np.array(master_st.jumps, dtype=float).reshape(-1, 2)
     rarr = np.array(master_st.resets, dtype=float).reshape(-1, 2)
-    metrics = compute_metrics(series, jarr, rarr, f_target=task.f_target, f_sn=params.f_sn,
-                              completed=operator.phase >= Phase.RELEASE)
-    return SimResult(cfg, series, jarr, metrics, wall, subject,
-                     extra={"m2s": m2s.counters(), "s2m": s2m.counters()})
+    metrics = compute_metrics(
+        series,
+        jarr,
+        rarr,
+        f_target=task.f_target,
+        f_sn=params.f_sn,
+        completed=operator.phase >= Phase.RELEASE,
+    )
+    return SimResult(
+        cfg,
+        series,
+        jarr,
+        metrics,
+        wall,
+        subject,
+        extra={"m2s": m2s.counters(), "s2m": s2m.counters()},
+    )

@@ -67,8 +67,10 @@ class LinkSettings:
             if not (isinstance(v, (int, float)) and 0.0 <= v < 1.0):
                 raise ValueError(f"link {name} must be in [0, 1), got {v!r}")
         if self.jitter_dist not in JITTER_DISTRIBUTIONS:
-            raise ValueError(f"link jitter_dist must be one of {', '.join(JITTER_DISTRIBUTIONS)},"
-                             f" got {self.jitter_dist!r}")
+            raise ValueError(
+                f"link jitter_dist must be one of {', '.join(JITTER_DISTRIBUTIONS)},"
+                f" got {self.jitter_dist!r}"
+            )
         if self.delay_ms > 60_000:
             raise ValueError(f"link delay_ms must be at most 60000, got {self.delay_ms}")
 
@@ -78,8 +80,10 @@ class LinkSettings:
         names = {f.name for f in dataclasses.fields(self)}
         bad = set(changes) - names
         if bad:
-            raise ValueError(f"unknown link setting(s) {', '.join(sorted(bad))}; allowed: "
-                             f"{', '.join(sorted(names))}")
+            raise ValueError(
+                f"unknown link setting(s) {', '.join(sorted(bad))}; allowed: "
+                f"{', '.join(sorted(names))}"
+            )
         return dataclasses.replace(self, **changes)
 
     def as_dict(self) -> dict[str, Any]:
@@ -115,8 +119,13 @@ class LinkShim(Generic[T]):
     def settings(self, s: LinkSettings) -> None:
         self._s = s
         self._delay_ns = int(round(s.delay_ms * 1e6))
-        self._fast = s.jitter_ms == 0 and s.loss == 0 and s.duplicate == 0 and \
-            s.reorder == 0 and s.rate_kbps == 0
+        self._fast = (
+            s.jitter_ms == 0
+            and s.loss == 0
+            and s.duplicate == 0
+            and s.reorder == 0
+            and s.rate_kbps == 0
+        )
         self.passthrough = self._fast and s.delay_ms == 0
 
     def _jitter_ns(self) -> float:
@@ -189,6 +198,11 @@ class LinkShim(Generic[T]):
         return out
 
     def counters(self) -> dict[str, int]:
-        return {"sent": self.sent, "dropped": self.dropped, "duplicated": self.duplicated,
-                "reordered": self.reordered, "delivered": self.delivered,
-                "in_flight": len(self._heap)}
+        return {
+            "sent": self.sent,
+            "dropped": self.dropped,
+            "duplicated": self.duplicated,
+            "reordered": self.reordered,
+            "delivered": self.delivered,
+            "in_flight": len(self._heap),
+        }

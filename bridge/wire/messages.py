@@ -123,14 +123,20 @@ class _Wire:
         if len(data) > MAX_MESSAGE_BYTES:
             raise WireError("size", f"{len(data)} bytes > {MAX_MESSAGE_BYTES}")
         try:
-            obj = msgpack.unpackb(data, raw=False, use_list=True, max_bin_len=0,
-                                  max_str_len=256, max_array_len=32, max_map_len=32,
-                                  max_ext_len=0)
+            obj = msgpack.unpackb(
+                data,
+                raw=False,
+                use_list=True,
+                max_bin_len=0,
+                max_str_len=256,
+                max_array_len=32,
+                max_map_len=32,
+                max_ext_len=0,
+            )
         except Exception as e:  # msgpack raises several unrelated types
             raise WireError("undecodable", f"{type(e).__name__}") from None
         if type(obj) is not list or len(obj) != 2 + len(cls.SPEC):
-            raise WireError("shape", f"expected an array of {2 + len(cls.SPEC)} for "
-                            f"{cls.__name__}")
+            raise WireError("shape", f"expected an array of {2 + len(cls.SPEC)} for {cls.__name__}")
         if obj[0] != SCHEMA_VERSION or type(obj[0]) is not int:
             raise WireError("version", f"schema version {obj[0]!r}, expected {SCHEMA_VERSION}")
         if obj[1] != cls.TAG or type(obj[1]) is not int:
@@ -161,9 +167,12 @@ class MasterToSlave(_Wire):
 
     TAG: ClassVar[int] = 1
     SPEC: ClassVar = (
-        ("seq", "int", 0, INT_MAX), ("t_send_ns", "int", 0, INT_MAX),
-        ("x_m", "vec3", -POS_MAX, POS_MAX), ("v_m", "vec3", -VEL_MAX, VEL_MAX),
-        ("f_md", "float", -FORCE_MAX, FORCE_MAX), ("rendering", "bool", 0, 1),
+        ("seq", "int", 0, INT_MAX),
+        ("t_send_ns", "int", 0, INT_MAX),
+        ("x_m", "vec3", -POS_MAX, POS_MAX),
+        ("v_m", "vec3", -VEL_MAX, VEL_MAX),
+        ("f_md", "float", -FORCE_MAX, FORCE_MAX),
+        ("rendering", "bool", 0, 1),
         ("boot", "int", 0, INT_MAX),
     )
 
@@ -194,11 +203,16 @@ class SlaveToMaster(_Wire):
 
     TAG: ClassVar[int] = 2
     SPEC: ClassVar = (
-        ("seq", "int", 0, INT_MAX), ("t_send_ns", "int", 0, INT_MAX),
-        ("k", "float", 0.0, STIFFNESS_MAX), ("segment", "int", 0, INT_MAX),
-        ("episode", "int", 0, INT_MAX), ("contact", "bool", 0, 1),
-        ("x_contact", "float", -POS_MAX, POS_MAX), ("f_e", "float", -FORCE_MAX, FORCE_MAX),
-        ("x_s", "vec3", -POS_MAX, POS_MAX), ("slave_mode", "int", 0, 4),
+        ("seq", "int", 0, INT_MAX),
+        ("t_send_ns", "int", 0, INT_MAX),
+        ("k", "float", 0.0, STIFFNESS_MAX),
+        ("segment", "int", 0, INT_MAX),
+        ("episode", "int", 0, INT_MAX),
+        ("contact", "bool", 0, 1),
+        ("x_contact", "float", -POS_MAX, POS_MAX),
+        ("f_e", "float", -FORCE_MAX, FORCE_MAX),
+        ("x_s", "vec3", -POS_MAX, POS_MAX),
+        ("slave_mode", "int", 0, 4),
         ("boot", "int", 0, INT_MAX),
     )
 
@@ -222,10 +236,14 @@ class SlaveTelemetry(_Wire):
 
     TAG: ClassVar[int] = 3
     SPEC: ClassVar = (
-        ("seq", "int", 0, INT_MAX), ("t_send_ns", "int", 0, INT_MAX),
-        ("rate_hz", "float", 0.0, 1e6), ("lateness_us_p99", "float", 0.0, 1e9),
-        ("rejected", "int", 0, INT_MAX), ("watchdog", "bool", 0, 1),
-        ("delay_ms_p50", "float", -1e6, 1e6), ("boot", "int", 0, INT_MAX),
+        ("seq", "int", 0, INT_MAX),
+        ("t_send_ns", "int", 0, INT_MAX),
+        ("rate_hz", "float", 0.0, 1e6),
+        ("lateness_us_p99", "float", 0.0, 1e9),
+        ("rejected", "int", 0, INT_MAX),
+        ("watchdog", "bool", 0, 1),
+        ("delay_ms_p50", "float", -1e6, 1e6),
+        ("boot", "int", 0, INT_MAX),
     )
 
 

@@ -99,25 +99,36 @@ class SimKukaController:
         bind_host, bind_port: the controller's own socket (port 0: any free one).
     """
 
-    def __init__(self, client_host: str = LOOPBACK, client_port: int = 30200,
-                 send_period_ms: int = 1, *, model: str = "iiwa14",
-                 tool: Sequence[float] = (0.0, 0.0, 0.0), q0: Sequence[float] | None = None,
-                 lag_s: float = SLAVE_LAG_S,
-                 dwell_s: Sequence[float] | None = (0.05, 0.05, 0.05, 0.05),
-                 initial_state: SessionState = SessionState.IDLE,
-                 quality: ConnectionQuality = ConnectionQuality.EXCELLENT,
-                 receive_multiplier: int = 1,
-                 command_mode: ClientCommandMode = ClientCommandMode.POSITION,
-                 env_force: Callable[[Vec3, Vec3], Vec3] | None = None,
-                 bind_host: str = LOOPBACK, bind_port: int = 0) -> None:
+    def __init__(
+        self,
+        client_host: str = LOOPBACK,
+        client_port: int = 30200,
+        send_period_ms: int = 1,
+        *,
+        model: str = "iiwa14",
+        tool: Sequence[float] = (0.0, 0.0, 0.0),
+        q0: Sequence[float] | None = None,
+        lag_s: float = SLAVE_LAG_S,
+        dwell_s: Sequence[float] | None = (0.05, 0.05, 0.05, 0.05),
+        initial_state: SessionState = SessionState.IDLE,
+        quality: ConnectionQuality = ConnectionQuality.EXCELLENT,
+        receive_multiplier: int = 1,
+        command_mode: ClientCommandMode = ClientCommandMode.POSITION,
+        env_force: Callable[[Vec3, Vec3], Vec3] | None = None,
+        bind_host: str = LOOPBACK,
+        bind_port: int = 0,
+    ) -> None:
         if send_period_ms not in SEND_PERIODS_MS:
-            raise ValueError(f"send_period_ms must be one of {SEND_PERIODS_MS}, "
-                             f"got {send_period_ms}")
+            raise ValueError(
+                f"send_period_ms must be one of {SEND_PERIODS_MS}, got {send_period_ms}"
+            )
         if client_host != LOOPBACK or bind_host != LOOPBACK:
             raise ValueError("the simulated controller only talks on 127.0.0.1")
         if dwell_s is not None and len(dwell_s) != 4:
-            raise ValueError("dwell_s: four durations (IDLE, MONITORING_WAIT, "
-                             "MONITORING_READY, COMMANDING_WAIT) or None")
+            raise ValueError(
+                "dwell_s: four durations (IDLE, MONITORING_WAIT, "
+                "MONITORING_READY, COMMANDING_WAIT) or None"
+            )
         if receive_multiplier < 1:
             raise ValueError("receive_multiplier must be >= 1")
         self.client = (client_host, int(client_port))
@@ -246,14 +257,18 @@ class SimKukaController:
         with self._lock:
             return self._tau.copy()
 
-    def answers_of(self, state: SessionState | None = None,
-                   kind: str | None = None) -> list[Answer]:
+    def answers_of(
+        self, state: SessionState | None = None, kind: str | None = None
+    ) -> list[Answer]:
         """The recorded answers to messages of a session state, of a kind ("command",
         "header")."""
         with self._lock:
             out = list(self.answers)
-        return [a for a in out if (state is None or a.state is state)
-                and (kind is None or a.kind == kind)]
+        return [
+            a
+            for a in out
+            if (state is None or a.state is state) and (kind is None or a.kind == kind)
+        ]
 
     def counts(self) -> dict[tuple[str, str], int]:
         """{(state name, kind): answers}."""
@@ -303,13 +318,18 @@ class SimKukaController:
                 continue
             info = self._sent_info.get(c.header.reflected_sequence_counter)
             state, quality = info if info is not None else (None, None)
-            a = Answer(now, c.header.sequence_counter, c.header.reflected_sequence_counter,
-                       state, quality, c.joint_position)
+            a = Answer(
+                now,
+                c.header.sequence_counter,
+                c.header.reflected_sequence_counter,
+                state,
+                quality,
+                c.joint_position,
+            )
             with self._lock:
                 self.answers.append(a)
             if info is None:
-                self.violations.append(f"answer reflects unknown sequence counter "
-                                       f"{a.reflected}")
+                self.violations.append(f"answer reflects unknown sequence counter {a.reflected}")
             if a.joints is not None:
                 self._accept(a)
 
@@ -328,8 +348,10 @@ class SimKukaController:
             return
         step = self.model.qd_max * self.period * self.receive_multiplier
         if np.any(np.abs(q - self._q_set) > step * (1.0 + 1e-9) + 1e-12):
-            self.violations.append(f"command {a.seq}: joint step beyond the velocity limit "
-                                   f"({np.max(np.abs(q - self._q_set) / step):.3f} x)")
+            self.violations.append(
+                f"command {a.seq}: joint step beyond the velocity limit "
+                f"({np.max(np.abs(q - self._q_set) / step):.3f} x)"
+            )
             return
         with self._lock:
             self._q_set = q
@@ -357,8 +379,12 @@ class SimKukaController:
         v = J[:3] @ qd
         f = np.zeros(3)
         if self.env_force is not None:
-            f = np.array(self.env_force((float(p[0]), float(p[1]), float(p[2])),
-                                        (float(v[0]), float(v[1]), float(v[2]))), dtype=float)
+            f = np.array(
+                self.env_force(
+                    (float(p[0]), float(p[1]), float(p[2])), (float(v[0]), float(v[1]), float(v[2]))
+                ),
+                dtype=float,
+            )
         tau = J[:3].T @ f
         with self._lock:
             self._q, self._qd, self._p, self._v, self._f, self._tau = q, qd, p, v, f, tau
@@ -372,15 +398,22 @@ class SimKukaController:
         t_ns = time.time_ns()
         jp = tuple(float(x) for x in q)
         msg = MonitoringMessage(
-            Header(MONITORING_MESSAGE_ID, seq, 0), session_state=state, quality=quality,
-            send_period_ms=self.send_period_ms, receive_multiplier=self.receive_multiplier,
-            number_of_joints=7, measured_joint_position=jp,
-            measured_torque=tuple(float(x) for x in tau), commanded_joint_position=tuple(
-                float(x) for x in q_set), commanded_torque=(0.0,) * 7,
+            Header(MONITORING_MESSAGE_ID, seq, 0),
+            session_state=state,
+            quality=quality,
+            send_period_ms=self.send_period_ms,
+            receive_multiplier=self.receive_multiplier,
+            number_of_joints=7,
+            measured_joint_position=jp,
+            measured_torque=tuple(float(x) for x in tau),
+            commanded_joint_position=tuple(float(x) for x in q_set),
+            commanded_torque=(0.0,) * 7,
             external_torque=tuple(float(x) for x in tau),
             timestamp=(t_ns // 1_000_000_000, t_ns % 1_000_000_000),
             ipo_joint_position=tuple(float(x) for x in q_set),
-            client_command_mode=self.command_mode, overlay_type=1)
+            client_command_mode=self.command_mode,
+            overlay_type=1,
+        )
         sock = self._sock
         assert sock is not None
         try:

@@ -56,10 +56,19 @@ class SimNetFT:
     `streaming`, `client` (the address it streams to).
     """
 
-    def __init__(self, port: int = 0, rate_hz: float = 1000.0, counts_per_force: float = 1e6,
-                 counts_per_torque: float = 1e6, force_fn: Fn3 | None = None,
-                 torque_fn: Fn3 | None = None, noise_std: float = 0.0, seed: int = 0,
-                 status: int = 0, drop_every: int = 0) -> None:
+    def __init__(
+        self,
+        port: int = 0,
+        rate_hz: float = 1000.0,
+        counts_per_force: float = 1e6,
+        counts_per_torque: float = 1e6,
+        force_fn: Fn3 | None = None,
+        torque_fn: Fn3 | None = None,
+        noise_std: float = 0.0,
+        seed: int = 0,
+        status: int = 0,
+        drop_every: int = 0,
+    ) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self._want_port = port
@@ -107,8 +116,9 @@ class SimNetFT:
         self._sock = sock
         self.port = sock.getsockname()[1]
         self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, name=f"sim-netft-{self.port}",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self._serve, name=f"sim-netft-{self.port}", daemon=True
+        )
         self._thread.start()
         return self
 
@@ -149,8 +159,7 @@ class SimNetFT:
     def wait_command(self, command: int, timeout: float = 1.0) -> bool:
         """Whether `command` arrived (already or within `timeout` s)."""
         with self._cond:
-            return self._cond.wait_for(lambda: any(c == command for c, _ in self.commands),
-                                       timeout)
+            return self._cond.wait_for(lambda: any(c == command for c, _ in self.commands), timeout)
 
     # ------------------------------------------------------------------------- serving
 
@@ -209,8 +218,10 @@ class SimNetFT:
         """The untared counts of one sample (force with noise, torque)."""
         f, t, n = self.force_fn(), self.torque_fn(), self._draw_noise()
         cf, ct = self.counts_per_force, self.counts_per_torque
-        return ((_counts(f[0] + n[0], cf), _counts(f[1] + n[1], cf), _counts(f[2] + n[2], cf)),
-                (_counts(t[0], ct), _counts(t[1], ct), _counts(t[2], ct)))
+        return (
+            (_counts(f[0] + n[0], cf), _counts(f[1] + n[1], cf), _counts(f[2] + n[2], cf)),
+            (_counts(t[0], ct), _counts(t[1], ct), _counts(t[2], ct)),
+        )
 
     def _send_due(self, sock: socket.socket) -> None:
         now = time.monotonic()
@@ -242,8 +253,12 @@ class SimNetFT:
         if self.drop_every and seq % self.drop_every == 0:
             self.dropped += 1
             return
-        data = RECORD.pack(seq, self._ft_seq, self.status & 0xFFFFFFFF,
-                           *(_clamp(c - z) for c, z in zip((*f, *t), b, strict=True)))
+        data = RECORD.pack(
+            seq,
+            self._ft_seq,
+            self.status & 0xFFFFFFFF,
+            *(_clamp(c - z) for c, z in zip((*f, *t), b, strict=True)),
+        )
         if client is None:
             return
         try:

@@ -20,19 +20,38 @@ Vec3 = tuple[float, float, float]
 
 
 class SlaveStandins:
-    def __init__(self, env: str = "quadratic", task: str = "press", seed: int = 0,
-                 fri_port: int = 30200, netft_port: int = 49152, send_period_ms: int = 2,
-                 model: str = "iiwa14", tool: Sequence[float] = (0.0, 0.0, 0.0),
-                 origin: Sequence[float] = (0.0, 0.0, 0.0), counts_per_force: float = 1e6,
-                 noise_std: float = 0.01) -> None:
+    def __init__(
+        self,
+        env: str = "quadratic",
+        task: str = "press",
+        seed: int = 0,
+        fri_port: int = 30200,
+        netft_port: int = 49152,
+        send_period_ms: int = 2,
+        model: str = "iiwa14",
+        tool: Sequence[float] = (0.0, 0.0, 0.0),
+        origin: Sequence[float] = (0.0, 0.0, 0.0),
+        counts_per_force: float = 1e6,
+        noise_std: float = 0.01,
+    ) -> None:
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
         self.env = make_environment(env, extent=TASKS[task]().extent)
         self.origin = tuple(float(c) for c in origin)
-        self.fri = SimKukaController(client_port=fri_port, send_period_ms=send_period_ms,
-                                     model=model, tool=tool, env_force=self._force_base)
-        self.netft = SimNetFT(port=netft_port, counts_per_force=counts_per_force,
-                              force_fn=self._force_now, noise_std=noise_std, seed=seed)
+        self.fri = SimKukaController(
+            client_port=fri_port,
+            send_period_ms=send_period_ms,
+            model=model,
+            tool=tool,
+            env_force=self._force_base,
+        )
+        self.netft = SimNetFT(
+            port=netft_port,
+            counts_per_force=counts_per_force,
+            force_fn=self._force_now,
+            noise_std=noise_std,
+            seed=seed,
+        )
 
     def _world(self, p_base: Vec3) -> Vec3:
         o = self.origin

@@ -18,13 +18,24 @@ pytestmark = pytest.mark.slow  # every test here starts other processes
 
 
 def cli(*args: str, timeout: float = 150, env: dict | None = None):
-    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True,
-                          text=True, timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "bridge.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
 
 
 def test_demo_with_the_slave_on_the_fri_and_netft_drivers(tmp_path):
-    p = cli("demo", "--slave-config", str(CONFIGS / "slave-sim-fri.toml"), "--json", "--out",
-            str(tmp_path))
+    p = cli(
+        "demo",
+        "--slave-config",
+        str(CONFIGS / "slave-sim-fri.toml"),
+        "--json",
+        "--out",
+        str(tmp_path),
+    )
     assert p.returncode == 0, p.stderr + (tmp_path / "slave.log").read_text()[-2000:]
     s = json.loads(p.stdout)
     assert s["stable"] is True
@@ -49,8 +60,11 @@ def test_devices_check_reports_each_device(tmp_path):
     assert "Traceback" not in p.stderr
     # with the stand-ins running, both drivers come up
     log = open(tmp_path / "standins.log", "w")
-    hw = subprocess.Popen([sys.executable, "-m", "bridge.cli", "standins", "-c",
-                           str(CONFIGS / "slave-sim-fri.toml")], stdout=log, stderr=log)
+    hw = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "standins", "-c", str(CONFIGS / "slave-sim-fri.toml")],
+        stdout=log,
+        stderr=log,
+    )
     try:
         t_end = time.monotonic() + 20
         while "ready:" not in (tmp_path / "standins.log").read_text():
@@ -77,8 +91,14 @@ def test_missing_force_dimension_sdk_is_one_line(tmp_path):
 
 
 def test_fri_controller_that_never_answers_is_one_line():
-    p = cli("slave", "-c", str(CONFIGS / "slave-sim-fri.toml"), "--no-log",
-            "--listen", "tcp/127.0.0.1:7469")
+    p = cli(
+        "slave",
+        "-c",
+        str(CONFIGS / "slave-sim-fri.toml"),
+        "--no-log",
+        "--listen",
+        "tcp/127.0.0.1:7469",
+    )
     assert p.returncode == 1
     assert "no FRI controller message on 127.0.0.1:30200 within 2 s" in p.stderr
     assert "Traceback" not in p.stderr

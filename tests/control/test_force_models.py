@@ -70,8 +70,9 @@ def test_adaptive_reference_matches_eq8(updates, x_probe):
         assert math.isclose(model.x_ref, x_ref, rel_tol=1e-9, abs_tol=1e-12 * (1.0 + scale))
         # eq. (6) with eq. (7) and (8): f_md = -k_md,k (x_m - x*_md,k)
         f6 = -k * (x_probe - x_ref)
-        assert math.isclose(model.force(x_probe), f6, rel_tol=1e-9,
-                            abs_tol=1e-11 * k * (1.0 + scale))
+        assert math.isclose(
+            model.force(x_probe), f6, rel_tol=1e-9, abs_tol=1e-11 * k * (1.0 + scale)
+        )
     assert model.updates == len(updates)
 
 
@@ -190,8 +191,9 @@ def test_rate_limit_bounded_step_towards_target(f_prev, f_target, max_step):
         assert out == f_target
     else:
         # moved the full step, in the right direction, without overshooting
-        assert math.isclose(abs(out - f_prev), max_step, rel_tol=1e-9,
-                            abs_tol=1e-12 * (1 + abs(f_prev)))
+        assert math.isclose(
+            abs(out - f_prev), max_step, rel_tol=1e-9, abs_tol=1e-12 * (1 + abs(f_prev))
+        )
         assert (out - f_prev) * (f_target - f_prev) > 0
         assert abs(f_target - out) < abs(f_target - f_prev)
 

@@ -39,9 +39,13 @@ def test_contact_losses_counts_drops_below_threshold():
 
 def _series(f_e, f_m, window=None):
     n = len(f_e)
-    return {"t_s": np.arange(n) * 1e-3, "f_e": np.asarray(f_e, float),
-            "f_m": np.asarray(f_m, float), "E_m": np.zeros(n),
-            "window": np.ones(n) if window is None else np.asarray(window, float)}
+    return {
+        "t_s": np.arange(n) * 1e-3,
+        "f_e": np.asarray(f_e, float),
+        "f_m": np.asarray(f_m, float),
+        "E_m": np.zeros(n),
+        "window": np.ones(n) if window is None else np.asarray(window, float),
+    }
 
 
 def test_verdict_stable_for_a_steady_hold_unstable_for_oscillation_and_runaway():

@@ -19,8 +19,13 @@ DT_NS = 1_000_000
 TOP = 0.005  # the master starts 5 mm above the surface (x* = 0)
 
 
-def scripted_path(depth: float = -0.010, hover: float = -0.0008, v_down: float = 0.01,
-                  v_up: float = 0.01, hover_s: float = 2.0) -> list[float]:
+def scripted_path(
+    depth: float = -0.010,
+    hover: float = -0.0008,
+    v_down: float = 0.01,
+    v_up: float = 0.01,
+    hover_s: float = 2.0,
+) -> list[float]:
     """Down at v_down to `depth`, back up at 10 mm/s to `hover` (barely pressing) and stay
     there `hover_s` (the slave's force decays to the master's near-zero command), then up
     at v_up to TOP and stay 0.5 s."""
@@ -57,8 +62,9 @@ class Row:
     jump: float | None
 
 
-def run(params: ControlParams, path: list[float], k_env: float = 300.0,
-        lag_s: float = 0.0) -> tuple[list[Row], MasterController, SlaveController]:
+def run(
+    params: ControlParams, path: list[float], k_env: float = 300.0, lag_s: float = 0.0
+) -> tuple[list[Row], MasterController, SlaveController]:
     master = MasterController(params, DT)
     slave = SlaveController(params, DT)
     x_s = path[0]
@@ -72,8 +78,22 @@ def run(params: ControlParams, path: list[float], k_env: float = 300.0,
         f_e = max(0.0, -k_env * x_s)
         cmd = slave.step(t, (0.0, 0.0, x_s), f_e, m2s)[2]
         s2m = slave.message(t)
-        rows.append(Row(i, x_m, x_s, f_e, m2s, s2m, s2m_in, cmd, master.mode, slave.mode,
-                        master.f_m, master.jump))
+        rows.append(
+            Row(
+                i,
+                x_m,
+                x_s,
+                f_e,
+                m2s,
+                s2m,
+                s2m_in,
+                cmd,
+                master.mode,
+                slave.mode,
+                master.f_m,
+                master.jump,
+            )
+        )
         x_s = cmd if lag_s == 0.0 else x_s + (cmd - x_s) * DT / lag_s
     return rows, master, slave
 
@@ -86,8 +106,13 @@ def distinct(seq):
     return out
 
 
-SLAVE_SEQUENCE = [SlaveMode.FREE, SlaveMode.HOLD_CONTACT, SlaveMode.FORCE,
-                  SlaveMode.HOLD_RELEASE, SlaveMode.FREE]
+SLAVE_SEQUENCE = [
+    SlaveMode.FREE,
+    SlaveMode.HOLD_CONTACT,
+    SlaveMode.FORCE,
+    SlaveMode.HOLD_RELEASE,
+    SlaveMode.FREE,
+]
 MASTER_SEQUENCE = [MasterMode.IDLE, MasterMode.RENDERING, MasterMode.IDLE]
 
 
@@ -141,7 +166,7 @@ def test_adaptive_press_and_release_mode_sequence(k_env, hover_s):
     assert hr.f_e <= p.f_sn
     assert not hr.s2m.contact
     assert {r.cmd for r in rows[i_hr:i_free]} == {hr.x_s}
-    for r in rows[i_hr + 1:i_free]:  # the switch back is checked from the next period on
+    for r in rows[i_hr + 1 : i_free]:  # the switch back is checked from the next period on
         assert r.m2s.x_m[2] < r.x_s - p.reach_tol
     # master drops the model on the first message with contact False
     assert i_idle == i_hr + 1
@@ -162,14 +187,16 @@ def test_adaptive_press_and_release_mode_sequence(k_env, hover_s):
 # with the master a little below the slave, or a withdrawal from HOLD_CONTACT) must not start
 # a second, phantom contact from the unloading: contact detection re-arms only once f_e has
 # fallen below f_sn / 2.
-@pytest.mark.parametrize("k_env, lag_s, v_up", [
-    (300.0, 0.0, 0.01),     # robot = command: a full second HOLD_CONTACT / RENDERING
-    (3000.0, 0.03, 0.001),  # 30 ms lag, slow withdrawal: two spurious contacts
-    (300.0, 0.03, 0.01),    # the passing walk above: a second episode is started silently
-])
+@pytest.mark.parametrize(
+    "k_env, lag_s, v_up",
+    [
+        (300.0, 0.0, 0.01),  # robot = command: a full second HOLD_CONTACT / RENDERING
+        (3000.0, 0.03, 0.001),  # 30 ms lag, slow withdrawal: two spurious contacts
+        (300.0, 0.03, 0.01),  # the passing walk above: a second episode is started silently
+    ],
+)
 def test_adaptive_release_has_no_spurious_second_contact(k_env, lag_s, v_up):
-    rows, master, slave = run(ControlParams(), scripted_path(v_up=v_up), k_env=k_env,
-                              lag_s=lag_s)
+    rows, master, slave = run(ControlParams(), scripted_path(v_up=v_up), k_env=k_env, lag_s=lag_s)
     assert distinct(r.slave_mode for r in rows) == SLAVE_SEQUENCE
     assert distinct(r.master_mode for r in rows) == MASTER_SEQUENCE
     assert slave.episode == 1
@@ -200,7 +227,7 @@ def test_adaptive_hold_contact_withdraw_returns_to_free():
     assert SlaveMode.FORCE not in slave_modes
     i_hc = next(r.i for r in rows if r.slave_mode is SlaveMode.HOLD_CONTACT)
     i_back = next(r.i for r in rows[i_hc:] if r.slave_mode is SlaveMode.FREE)
-    for r in rows[i_hc + 1:i_back]:
+    for r in rows[i_hc + 1 : i_back]:
         assert r.m2s.x_m[2] < r.x_s + p.reach_tol
         assert r.m2s.f_md < r.f_e
     back = rows[i_back]
@@ -212,8 +239,11 @@ def test_adaptive_hold_contact_withdraw_returns_to_free():
 
 def test_adaptive_withdraw_has_no_spurious_second_contact():
     rows, master, slave = run(ControlParams(), withdraw_path(), lag_s=0.03)
-    assert distinct(r.slave_mode for r in rows) == [SlaveMode.FREE, SlaveMode.HOLD_CONTACT,
-                                                    SlaveMode.FREE]
+    assert distinct(r.slave_mode for r in rows) == [
+        SlaveMode.FREE,
+        SlaveMode.HOLD_CONTACT,
+        SlaveMode.FREE,
+    ]
     assert distinct(r.master_mode for r in rows) == MASTER_SEQUENCE
     assert slave.episode == 1
 
@@ -233,8 +263,12 @@ def test_mmt_tracks_master_and_renders_fixed_reference_spring(lag_s):
         assert r.slave_mode is SlaveMode.TRACK
         assert r.cmd == r.m2s.x_m[2]
         msg = r.s2m_in
-        if (msg is not None and msg.contact and msg.segment >= 1
-                and (msg.episode, msg.segment) != applied):
+        if (
+            msg is not None
+            and msg.contact
+            and msg.segment >= 1
+            and (msg.episode, msg.segment) != applied
+        ):
             applied = (msg.episode, msg.segment)
             k_applied, x_c = msg.k, msg.x_contact
             n_updates += 1
@@ -260,8 +294,18 @@ def test_mmt_tracks_master_and_renders_fixed_reference_spring(lag_s):
 
 
 def s2m_msg(seq, k=300.0, segment=1, episode=1, contact=True, x_contact=0.0, f_e=0.5):
-    return SlaveToMaster(seq, seq * DT_NS, k, segment, episode, contact, x_contact, f_e,
-                         (0.0, 0.0, 0.0), int(SlaveMode.FORCE))
+    return SlaveToMaster(
+        seq,
+        seq * DT_NS,
+        k,
+        segment,
+        episode,
+        contact,
+        x_contact,
+        f_e,
+        (0.0, 0.0, 0.0),
+        int(SlaveMode.FORCE),
+    )
 
 
 @pytest.mark.parametrize("scheme", [Scheme.ADAPTIVE, Scheme.MMT])

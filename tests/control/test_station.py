@@ -32,7 +32,13 @@ def test_master_record_holds_inputs_and_outputs():
     tk = st.tick(5_000_000, P0, V0, None, scale=0.5, phase=2, window=True)
     assert isinstance(tk, MasterTick)
     assert (tk.t_ns, tk.p_m, tk.v_m, tk.scale, tk.phase, tk.window) == (
-        5_000_000, P0, V0, 0.5, 2, True)
+        5_000_000,
+        P0,
+        V0,
+        0.5,
+        2,
+        True,
+    )
     assert (tk.taken_seq, tk.taken_boot) == (-1, -1)
     assert math.isnan(tk.jump) and tk.f_m == 0.0 and tk.mode == 0
     assert tk.row() == tuple(getattr(tk, f.name) for f in dataclasses.fields(tk))

@@ -52,7 +52,6 @@ build = _load("build")
 gen_symbols = _load("gen_symbols")
 
 
-
 def _have_fdc() -> bool:
     try:
         return importlib.util.find_spec("forcedimension_core") is not None
@@ -65,7 +64,8 @@ NO_FDC = "forcedimension-core not installed (pip install 'ammt[forcedimension]',
 needs_fdc = pytest.mark.skipif(not HAVE_FDC, reason=NO_FDC)
 no_system_sdk = pytest.mark.skipif(
     bool(build.system_libdrd()),
-    reason="a libdrd in /usr/local/lib, which forcedimension-core always searches")
+    reason="a libdrd in /usr/local/lib, which forcedimension-core always searches",
+)
 
 
 class FakeSDK:
@@ -76,21 +76,25 @@ class FakeSDK:
         lib = self.lib = ctypes.CDLL(str(path))
         d3 = ctypes.POINTER(ctypes.c_double)
         for name, args, res in [
-            ("fake_reset", [], None), ("fake_set_devices", [ctypes.c_int], None),
+            ("fake_reset", [], None),
+            ("fake_set_devices", [ctypes.c_int], None),
             ("fake_set_serial", [ctypes.c_int, ctypes.c_int], None),
             ("fake_set_type", [ctypes.c_int, ctypes.c_int], None),
             ("fake_set_open_forces", [ctypes.c_int], None),
             ("fake_set_position", [ctypes.c_double] * 3, None),
             ("fake_set_velocity", [ctypes.c_double] * 3, None),
             ("fake_set_buttons", [ctypes.c_uint], None),
-            ("fake_get_force", [d3], None), ("fake_get_commanded_force", [d3], None),
+            ("fake_get_force", [d3], None),
+            ("fake_get_commanded_force", [d3], None),
             ("fake_force_enabled", [], ctypes.c_int),
             ("fake_gravity_compensation", [], ctypes.c_int),
             ("fake_get_max_force", [], ctypes.c_double),
-            ("fake_is_open", [], ctypes.c_int), ("fake_open_count", [], ctypes.c_int),
+            ("fake_is_open", [], ctypes.c_int),
+            ("fake_open_count", [], ctypes.c_int),
             ("fake_fail_next", [ctypes.c_int], None),
             ("fake_fail_on", [ctypes.c_char_p, ctypes.c_int, ctypes.c_int], None),
-            ("fake_trace", [], ctypes.c_char_p), ("fake_trace_clear", [], None),
+            ("fake_trace", [], ctypes.c_char_p),
+            ("fake_trace_clear", [], None),
         ]:
             fn = getattr(lib, name)
             fn.argtypes, fn.restype = args, res
@@ -141,8 +145,10 @@ def fake(sdk_root: Path) -> FakeSDK:
 
     loaded = Path(runtime._libdrd._name).resolve()
     if loaded != lib_path:
-        pytest.skip(f"forcedimension_core was imported in this process before the fake "
-                    f"(from {loaded}; already imported: {already is not None})")
+        pytest.skip(
+            f"forcedimension_core was imported in this process before the fake "
+            f"(from {loaded}; already imported: {already is not None})"
+        )
     sdk = FakeSDK(lib_path)
     assert sdk.lib._handle == runtime._libdrd._handle, "not the library the package loaded"
     return sdk
@@ -226,8 +232,11 @@ def test_open_by_serial(sdk: FakeSDK):
     sdk.set_serial(1, 4242)
     with ForceDimensionDevice(serial=4242) as d:
         assert d.serial_number == 4242 and d.device_id == 1
-    with pytest.raises(DeviceError, match=r"no Force Dimension device found with serial 999 "
-                                          r"\(2 connected\)"):
+    with pytest.raises(
+        DeviceError,
+        match=r"no Force Dimension device found with serial 999 "
+        r"\(2 connected\)",
+    ):
         ForceDimensionDevice(serial=999).open()
 
 
@@ -335,14 +344,18 @@ def test_velocity_timeout_keeps_the_last_estimate(sdk: FakeSDK, dev: ForceDimens
 # ------------------------------------------------------------------ errors and safety
 
 
-def test_an_error_code_raises_with_the_sdk_text_and_forces_go_off(sdk: FakeSDK,
-                                                                  dev: ForceDimensionDevice):
+def test_an_error_code_raises_with_the_sdk_text_and_forces_go_off(
+    sdk: FakeSDK, dev: ForceDimensionDevice
+):
     dev.enable_force(True)
     dev.set_force((0.0, 0.0, 4.0))
     assert sdk.force() == (0.0, 0.0, 4.0)
     sdk.fail_next(DHD_ERROR_COM)
-    with pytest.raises(DeviceError, match=r"read position failed: communication error "
-                                          r"\(dhd error 2\); forces disabled"):
+    with pytest.raises(
+        DeviceError,
+        match=r"read position failed: communication error "
+        r"\(dhd error 2\); forces disabled",
+    ):
         dev.position()
     assert sdk.force_enabled() == 0 and sdk.force() == (0.0, 0.0, 0.0)
     assert not dev.forces_enabled
@@ -427,8 +440,14 @@ def test_close_reports_a_failure_after_trying_everything(sdk: FakeSDK):
 
 def _run(code: str, env: dict[str, str]) -> subprocess.CompletedProcess:
     env = {**env, "PYTHONPATH": os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])}
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 OPEN_AND_REPORT = """
@@ -446,7 +465,7 @@ def _one_error_line(r: subprocess.CompletedProcess) -> str:
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     assert len(lines) == 1 and lines[0].startswith("ERROR "), r.stdout
-    return lines[0][len("ERROR "):]
+    return lines[0][len("ERROR ") :]
 
 
 @pytest.mark.slow
@@ -486,8 +505,9 @@ def test_package_not_installed_is_one_line(tmp_path: Path):
                     raise ModuleNotFoundError(f"No module named {name!r}", name=name)
         sys.meta_path.insert(0, _Hide())
     """
-    msg = _one_error_line(_run(textwrap.dedent(blocker) + textwrap.dedent(OPEN_AND_REPORT),
-                               build.fake_env(tmp_path)))
+    msg = _one_error_line(
+        _run(textwrap.dedent(blocker) + textwrap.dedent(OPEN_AND_REPORT), build.fake_env(tmp_path))
+    )
     assert msg.startswith("Force Dimension SDK not found")
     assert "forcedimension-core package is not installed" in msg
 
@@ -499,8 +519,13 @@ def test_a_library_missing_a_declared_function_is_one_line(sdk_root: Path, tmp_p
     # An SDK of another version may lack a function the bindings declare at import.
     # (sdk_root only for its skip without gcc.)
     src = tmp_path / "libdrd_missing.c"
-    src.write_text("\n".join(ln for ln in gen_symbols.C_SOURCE.read_text().splitlines()
-                             if not ln.startswith("FDAPI int drdStop(")))
+    src.write_text(
+        "\n".join(
+            ln
+            for ln in gen_symbols.C_SOURCE.read_text().splitlines()
+            if not ln.startswith("FDAPI int drdStop(")
+        )
+    )
     root = tmp_path / "sdk"
     build.build_fake_sdk(root, source=src)
     msg = _one_error_line(_run(OPEN_AND_REPORT, build.fake_env(root)))
@@ -512,8 +537,10 @@ def test_a_library_missing_a_declared_function_is_one_line(sdk_root: Path, tmp_p
 @no_system_sdk
 def test_open_retries_the_import_after_fdsdk_is_fixed(sdk_root: Path, tmp_path: Path):
     attempt = textwrap.dedent(OPEN_AND_REPORT)
-    code = (f"import os\nos.environ['FDSDK'] = {str(tmp_path)!r}\n{attempt}"
-            f"os.environ['FDSDK'] = {str(sdk_root)!r}\n{attempt}")
+    code = (
+        f"import os\nos.environ['FDSDK'] = {str(tmp_path)!r}\n{attempt}"
+        f"os.environ['FDSDK'] = {str(sdk_root)!r}\n{attempt}"
+    )
     r = _run(code, build.fake_env(tmp_path))
     assert r.returncode == 0, r.stderr
     first, second = r.stdout.splitlines()

@@ -76,16 +76,29 @@ def pair(period_ms: int = 1, sim_kw: dict | None = None, **robot_kw):
     assert sim.error is None, sim.error
 
 
-def monitoring(seq: int, state: SessionState = S.MONITORING_READY,
-               quality: ConnectionQuality = Q.EXCELLENT, q=HOME) -> MonitoringMessage:
+def monitoring(
+    seq: int,
+    state: SessionState = S.MONITORING_READY,
+    quality: ConnectionQuality = Q.EXCELLENT,
+    q=HOME,
+) -> MonitoringMessage:
     return MonitoringMessage(
-        Header(MONITORING_MESSAGE_ID, seq, 0), session_state=state, quality=quality,
-        send_period_ms=1, receive_multiplier=1, number_of_joints=7,
-        measured_joint_position=tuple(q), measured_torque=(0.5,) * 7,
-        commanded_joint_position=tuple(q), commanded_torque=(0.0,) * 7,
-        external_torque=(0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 0.7), timestamp=(12, 345_000_000),
-        ipo_joint_position=tuple(q), client_command_mode=ClientCommandMode.POSITION,
-        overlay_type=1)
+        Header(MONITORING_MESSAGE_ID, seq, 0),
+        session_state=state,
+        quality=quality,
+        send_period_ms=1,
+        receive_multiplier=1,
+        number_of_joints=7,
+        measured_joint_position=tuple(q),
+        measured_torque=(0.5,) * 7,
+        commanded_joint_position=tuple(q),
+        commanded_torque=(0.0,) * 7,
+        external_torque=(0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 0.7),
+        timestamp=(12, 345_000_000),
+        ipo_joint_position=tuple(q),
+        client_command_mode=ClientCommandMode.POSITION,
+        overlay_type=1,
+    )
 
 
 def commands(answers) -> np.ndarray:
@@ -116,8 +129,15 @@ def test_command_round_trip_and_header_only():
 
 def _unknown_fields() -> bytes:
     # field 9 varint, field 10 fixed64, field 11 length-delimited, field 12 fixed32
-    return (bytes([9 << 3 | 0, 0x96, 0x01]) + bytes([10 << 3 | 1]) + b"\x00" * 8
-            + bytes([11 << 3 | 2, 3]) + b"abc" + bytes([12 << 3 | 5]) + b"\x01\x02\x03\x04")
+    return (
+        bytes([9 << 3 | 0, 0x96, 0x01])
+        + bytes([10 << 3 | 1])
+        + b"\x00" * 8
+        + bytes([11 << 3 | 2, 3])
+        + b"abc"
+        + bytes([12 << 3 | 5])
+        + b"\x01\x02\x03\x04"
+    )
 
 
 def test_decode_skips_unknown_fields_and_accepts_packed_doubles():
@@ -179,8 +199,7 @@ def test_answers_follow_the_session_rules_message_by_message():
             s0 = robot.status()
 
             def exchange(m, expect_answer=True):
-                ctl.sendto(m if isinstance(m, bytes) else encode_monitoring(m),
-                           ("127.0.0.1", port))
+                ctl.sendto(m if isinstance(m, bytes) else encode_monitoring(m), ("127.0.0.1", port))
                 ctl.settimeout(1.0 if expect_answer else 0.1)
                 if not expect_answer:
                     with pytest.raises(TimeoutError):
@@ -189,8 +208,7 @@ def test_answers_follow_the_session_rules_message_by_message():
                 return decode_command(ctl.recvfrom(2048)[0])
 
             exchange(monitoring(seq + 1, S.IDLE), expect_answer=False)
-            for k, st in ((2, S.MONITORING_WAIT), (3, S.MONITORING_READY),
-                          (4, S.COMMANDING_WAIT)):
+            for k, st in ((2, S.MONITORING_WAIT), (3, S.MONITORING_READY), (4, S.COMMANDING_WAIT)):
                 a = exchange(monitoring(seq + k, st))
                 assert a.joint_position is None
                 assert a.header.reflected_sequence_counter == seq + k
@@ -206,10 +224,27 @@ def test_answers_follow_the_session_rules_message_by_message():
             assert a.header.reflected_sequence_counter == seq + 10
             st = robot.status()
             assert not st["commanding"] and "FAIR" in st["reason_not_commanding"]
-            delta = {k: st[k] - s0[k] for k in ("dropped", "stale", "rejected", "packets",
-                                                 "answers", "header_only", "commands")}
-            assert delta == {"dropped": 4, "stale": 1, "rejected": 1, "packets": 6,
-                             "answers": 5, "header_only": 3, "commands": 2}
+            delta = {
+                k: st[k] - s0[k]
+                for k in (
+                    "dropped",
+                    "stale",
+                    "rejected",
+                    "packets",
+                    "answers",
+                    "header_only",
+                    "commands",
+                )
+            }
+            assert delta == {
+                "dropped": 4,
+                "stale": 1,
+                "rejected": 1,
+                "packets": 6,
+                "answers": 5,
+                "header_only": 3,
+                "commands": 2,
+            }
             assert robot.external_torque() == (0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 0.7)
         finally:
             robot.close()
@@ -224,6 +259,7 @@ def test_walks_every_session_state(period_ms):
     dwell = max(0.05, 20 * period_ms * 1e-3)
     seen: set = set()
     with pair(period_ms, {"dwell_s": (dwell,) * 4}) as (sim, robot):
+
         def snapshot():
             st = robot.status()
             seen.add((st["session_state"], st["commanding"], st["reason_not_commanding"]))
@@ -267,8 +303,10 @@ def test_dropped_packets_are_counted_and_commanding_goes_on():
 
 
 def test_quality_drop_freezes_the_command_and_resumes():
-    with pair(1, {"dwell_s": None, "initial_state": S.COMMANDING_ACTIVE},
-              max_cart_speed=0.05) as (sim, robot):
+    with pair(1, {"dwell_s": None, "initial_state": S.COMMANDING_ACTIVE}, max_cart_speed=0.05) as (
+        sim,
+        robot,
+    ):
         p0 = np.array(robot.position())
         target = p0 + (0.02, 0.0, -0.01)
         robot.command(tuple(target))
@@ -278,11 +316,11 @@ def test_quality_drop_freezes_the_command_and_resumes():
         st = robot.status()
         assert st["quality"] == "FAIR"
         assert st["reason_not_commanding"] == "connection quality FAIR (below GOOD)"
-        assert wait_until(lambda: len([a for a in sim.answers_of()
-                                       if a.quality is Q.FAIR]) > 50)
+        assert wait_until(lambda: len([a for a in sim.answers_of() if a.quality is Q.FAIR]) > 50)
         sim.set_quality(Q.GOOD)
-        assert wait_until(lambda: np.linalg.norm(np.array(sim.tool_position()) - target)
-                          < 1e-4, timeout=10.0)
+        assert wait_until(
+            lambda: np.linalg.norm(np.array(sim.tool_position()) - target) < 1e-4, timeout=10.0
+        )
         assert robot.status()["commanding"]
     answers = sim.answers_of(S.COMMANDING_ACTIVE)
     i_fair = next(i for i, a in enumerate(answers) if a.quality is Q.FAIR)
@@ -302,8 +340,14 @@ def test_position_and_velocity_limits_are_never_exceeded(period_ms, qd_deg):
     lo = HOME - np.radians(8.0)
     hi = HOME + np.radians(8.0)
     qd = IIWA14.qd_max if qd_deg is None else np.full(7, math.radians(qd_deg))
-    with pair(period_ms, {"dwell_s": None, "initial_state": S.COMMANDING_ACTIVE},
-              q_min=lo, q_max=hi, qd_max=qd, max_cart_speed=None) as (sim, robot):
+    with pair(
+        period_ms,
+        {"dwell_s": None, "initial_state": S.COMMANDING_ACTIVE},
+        q_min=lo,
+        q_max=hi,
+        qd_max=qd,
+        max_cart_speed=None,
+    ) as (sim, robot):
         far = np.array(robot.position()) + (0.8, 0.6, -0.6)  # well out of reach
         robot.command(tuple(far))
         n = 250 if period_ms == 1 else 100
@@ -320,17 +364,22 @@ def test_position_and_velocity_limits_are_never_exceeded(period_ms, qd_deg):
 
 def test_cartesian_tracking_keeps_orientation_and_reports_external_torque():
     f_env = (0.0, 0.0, 4.0)  # the object pushes the tool up with 4 N
-    with pair(1, {"dwell_s": (0.02,) * 4, "env_force": lambda p, v: f_env},
-              origin=(0.5, 0.0, 0.6)) as (sim, robot):
+    with pair(
+        1, {"dwell_s": (0.02,) * 4, "env_force": lambda p, v: f_env}, origin=(0.5, 0.0, 0.6)
+    ) as (sim, robot):
         assert wait_until(lambda: robot.status()["commanding"])
         x0 = np.array(robot.position())
         _, R0 = KIN.fk(robot.joint_positions())
         target = x0 + (0.03, -0.02, 0.015)
         robot.command(tuple(target))
         speeds = []
-        assert wait_until(lambda: speeds.append(np.linalg.norm(robot.velocity())) or
-                          np.linalg.norm(np.array(sim.tool_position()) - (target + robot.origin))
-                          < 1e-4, timeout=10.0)
+        assert wait_until(
+            lambda: (
+                speeds.append(np.linalg.norm(robot.velocity()))
+                or np.linalg.norm(np.array(sim.tool_position()) - (target + robot.origin)) < 1e-4
+            ),
+            timeout=10.0,
+        )
         assert wait_until(lambda: np.linalg.norm(np.array(robot.position()) - target) < 1e-4)
         assert max(speeds) > 0.02
         _, R1 = KIN.fk(robot.joint_positions())
@@ -351,8 +400,14 @@ def test_receive_multiplier_and_torque_mode():
     assert np.all(gaps == 2)  # every second message answered
     assert sim.violations == []  # steps limited over 2 periods, checked by the controller
 
-    with pair(1, {"dwell_s": None, "initial_state": S.COMMANDING_ACTIVE,
-                  "command_mode": ClientCommandMode.TORQUE}) as (sim, robot):
+    with pair(
+        1,
+        {
+            "dwell_s": None,
+            "initial_state": S.COMMANDING_ACTIVE,
+            "command_mode": ClientCommandMode.TORQUE,
+        },
+    ) as (sim, robot):
         robot.command(tuple(np.array(robot.position()) + (0.0, 0.0, 0.05)))
         assert wait_until(lambda: len(sim.answers_of()) > 20)
         st = robot.status()

@@ -48,8 +48,9 @@ def test_zero_pose_is_the_upright_candle(model, height):
 def test_joint_axes_match_the_hardware_directions():
     # A1 +z, A2 +y, A3 +z, A4 -y, A5 +z, A6 +y, A7 +z at the zero pose (KUKA's convention)
     J = K14.jacobian(np.zeros(7))
-    expected = np.array([[0, 0, 1], [0, 1, 0], [0, 0, 1], [0, -1, 0], [0, 0, 1], [0, 1, 0],
-                         [0, 0, 1]], dtype=float)
+    expected = np.array(
+        [[0, 0, 1], [0, 1, 0], [0, 0, 1], [0, -1, 0], [0, 0, 1], [0, 1, 0], [0, 0, 1]], dtype=float
+    )
     np.testing.assert_allclose(J[3:].T, expected, atol=1e-12)
 
 
@@ -60,8 +61,7 @@ def test_hand_checked_poses():
     np.testing.assert_allclose(K14.position(q), (d[2] + d[4] + d[6], 0.0, d[0]), atol=1e-12)
     q = np.zeros(7)
     q[3] = math.pi / 2  # A4 +90 deg about -y: the forearm points along -x
-    np.testing.assert_allclose(K14.position(q), (-(d[4] + d[6]), 0.0, d[0] + d[2]),
-                               atol=1e-12)
+    np.testing.assert_allclose(K14.position(q), (-(d[4] + d[6]), 0.0, d[0] + d[2]), atol=1e-12)
     q = np.zeros(7)
     q[0], q[1] = math.pi / 2, math.pi / 2  # and A1 turns that towards +y
     np.testing.assert_allclose(K14.position(q), (0.0, d[2] + d[4] + d[6], d[0]), atol=1e-12)
@@ -92,11 +92,13 @@ def test_jacobian_matches_finite_differences(kin):
 
 
 def test_rotation_error_is_a_proper_logarithm():
-    for axis in (np.array([1.0, 0, 0]), np.array([0, 1.0, 1.0]) / math.sqrt(2),
-                 np.array([1.0, -2.0, 0.5]) / math.sqrt(5.25)):
+    for axis in (
+        np.array([1.0, 0, 0]),
+        np.array([0, 1.0, 1.0]) / math.sqrt(2),
+        np.array([1.0, -2.0, 0.5]) / math.sqrt(5.25),
+    ):
         for theta in (1e-9, 0.3, 2.0, math.pi - 1e-9, math.pi):
-            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]],
-                          [-axis[1], axis[0], 0]])
+            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
             R = np.eye(3) + math.sin(theta) * K + (1 - math.cos(theta)) * K @ K
             e = rotation_error(R, np.eye(3))
             assert abs(np.linalg.norm(e) - theta) < 1e-7

@@ -82,8 +82,9 @@ def test_request_bytes_match_the_protocol():
 
 def test_record_bytes_match_the_protocol():
     rec = RdtRecord(1, 0x10203040, 0x80000000, -1, 1_000_000, -2_000_000, 2, 0, -(2**31))
-    wire = bytes.fromhex("00000001 10203040 80000000 ffffffff 000f4240 ffe17b80"
-                         "00000002 00000000 80000000")
+    wire = bytes.fromhex(
+        "00000001 10203040 80000000 ffffffff 000f4240 ffe17b8000000002 00000000 80000000"
+    )
     assert len(wire) == 36
     assert pack_record(rec) == wire
     assert unpack_record(wire) == rec
@@ -121,10 +122,15 @@ def test_is_a_force_sensor_and_checks_its_arguments():
 @pytest.mark.parametrize("cpf,cpt", [(1e6, 1e6), (1000.0, 2500.0)])
 def test_read_converts_counts_to_newtons(cpf, cpt):
     force, torque = (1.5, -2.25, 9.81), (0.125, -0.3, 0.05)
-    with SimNetFT(counts_per_force=cpf, counts_per_torque=cpt, force_fn=lambda: force,
-                  torque_fn=lambda: torque) as sim:
-        with NetFTSensor(LOCAL, sim.port, counts_per_force=cpf, counts_per_torque=cpt,
-                         bias_on_open=False) as s:
+    with SimNetFT(
+        counts_per_force=cpf,
+        counts_per_torque=cpt,
+        force_fn=lambda: force,
+        torque_fn=lambda: torque,
+    ) as sim:
+        with NetFTSensor(
+            LOCAL, sim.port, counts_per_force=cpf, counts_per_torque=cpt, bias_on_open=False
+        ) as s:
             assert close_to(s.read(), force, 0.5 / cpf + 1e-12)
             assert close_to(s.torque(), torque, 0.5 / cpt + 1e-12)
             assert close_to(s.wrench(), force + torque, 0.5 / min(cpf, cpt) + 1e-12)
@@ -303,8 +309,10 @@ def test_a_silent_peer_times_out_with_a_one_line_device_error():
 
 def test_datagrams_from_anyone_but_the_sensor_are_ignored(sim):
     sim.force_fn = lambda: (0.0, 0.0, 1.0)
-    with NetFTSensor(LOCAL, sim.port, bias_on_open=False) as s, \
-            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rogue:
+    with (
+        NetFTSensor(LOCAL, sim.port, bias_on_open=False) as s,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rogue,
+    ):
         rogue.bind((LOCAL, 0))
         bad = pack_record(RdtRecord(10**6, 0, 0, 0, 0, 999_000_000, 0, 0, 0))
         for _ in range(20):
@@ -318,11 +326,20 @@ def test_datagrams_from_anyone_but_the_sensor_are_ignored(sim):
 def test_scripted_sensor_late_records_restarts_and_buffered_packets():
     """A hand-driven peer: duplicates and reordered records are dropped, a far-behind
     sequence is a restart (no gap), a datagram of two records counts both, junk is counted."""
+
     def rec(seq, fz):
         return pack_record(RdtRecord(seq, seq, 0, 0, 0, fz, 0, 0, 0))
 
-    script = [rec(9000, 1), rec(9001, 2), rec(9001, 9), rec(8999, 9), rec(9004, 4),
-              b"junk", rec(9005, 5) + rec(9006, 6), rec(3, 7)]
+    script = [
+        rec(9000, 1),
+        rec(9001, 2),
+        rec(9001, 9),
+        rec(8999, 9),
+        rec(9004, 4),
+        b"junk",
+        rec(9005, 5) + rec(9006, 6),
+        rec(3, 7),
+    ]
     # open() blocks until the first record, so the peer answers from its own thread
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
         peer.bind((LOCAL, 0))
@@ -335,13 +352,19 @@ def test_scripted_sensor_late_records_restarts_and_buffered_packets():
 
         th = threading.Thread(target=serve, daemon=True)
         th.start()
-        with NetFTSensor(LOCAL, peer.getsockname()[1], counts_per_force=1.0,
-                         bias_on_open=False, timeout_s=5.0) as s:
+        with NetFTSensor(
+            LOCAL, peer.getsockname()[1], counts_per_force=1.0, bias_on_open=False, timeout_s=5.0
+        ) as s:
             assert wait_until(lambda: s.samples == 6)
             assert s.read() == (0.0, 0.0, 7.0)
             stats = s.stats()
-            assert (stats["gaps"], stats["missed"], stats["late"], stats["restarts"],
-                    stats["bad_packets"]) == (1, 2, 2, 1, 1)
+            assert (
+                stats["gaps"],
+                stats["missed"],
+                stats["late"],
+                stats["restarts"],
+                stats["bad_packets"],
+            ) == (1, 2, 2, 1, 1)
         th.join(1.0)
 
 

@@ -23,14 +23,18 @@ pytestmark = pytest.mark.slow  # every test here starts other processes
 
 
 def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def count(path, topic, direction):
     with open(path, "rb") as fh:
-        return sum(1 for _, ch, _ in make_reader(fh).iter_messages()
-                   if ch.topic == topic and ch.metadata.get("direction") == direction)
+        return sum(
+            1
+            for _, ch, _ in make_reader(fh).iter_messages()
+            if ch.topic == topic and ch.metadata.get("direction") == direction
+        )
 
 
 @pytest.fixture(scope="module")
@@ -85,8 +89,10 @@ def test_kill_mid_recording_then_recover(tmp_path):
     r = cli("log", "recover", str(src), "-o", str(out))
     assert r.returncode == 0, r.stderr
     with open(out, "rb") as fh:
-        msgs = [(ch.topic, ch.metadata.get("direction"), m.log_time)
-                for _, ch, m in make_reader(fh).iter_messages()]
+        msgs = [
+            (ch.topic, ch.metadata.get("direction"), m.log_time)
+            for _, ch, m in make_reader(fh).iter_messages()
+        ]
     tx = [t for topic, d, t in msgs if topic == "/s2m/state" and d == "tx"]
     # everything up to the last flush survives: at most 1 s of the 450 Hz stream is lost
     assert len(tx) >= st["sent"] - 450 * 1.0 - 10, (len(tx), st["sent"])
@@ -109,6 +115,7 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
     from mcap.writer import Writer
 
     from bridge.logs.session import TICKS
+
     bad = tmp_path / "tampered.mcap"
     msgs, meta, _ = read_log(sim_log)
     with open(sim_log, "rb") as fin, open(bad, "wb") as fout:
@@ -116,10 +123,15 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
         summary = reader.get_summary()
         w = Writer(fout)
         w.start()
-        sids = {sid: w.register_schema(s.name, s.encoding, s.data)
-                for sid, s in summary.schemas.items()}
-        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids.get(c.schema_id, 0),
-                                        dict(c.metadata)) for cid, c in summary.channels.items()}
+        sids = {
+            sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()
+        }
+        cids = {
+            cid: w.register_channel(
+                c.topic, c.message_encoding, sids.get(c.schema_id, 0), dict(c.metadata)
+            )
+            for cid, c in summary.channels.items()
+        }
         for name, data in meta.items():
             w.add_metadata(name, data)
         f_m = [n for n, _ in TICKS["/master/tick"]].index("f_m")
@@ -138,13 +150,17 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
     assert r.returncode == 1
     d = json.loads(r.stdout)
     assert not d["identical"] and d["roles"]["master"]["max_diff"]["f_m"] == pytest.approx(
-        1e-6, rel=1e-3)
+        1e-6, rel=1e-3
+    )
 
 
 def test_replay_reproduces_recorded_timing_and_rate(sim_log, tmp_path):
     msgs, _, _ = read_log(sim_log)
-    rec_t = np.array(sorted(m.log_time for m in msgs
-                            if m.topic == "/s2m/state" and m.metadata["direction"] == "tx"))
+    rec_t = np.array(
+        sorted(
+            m.log_time for m in msgs if m.topic == "/s2m/state" and m.metadata["direction"] == "tx"
+        )
+    )
     port = __import__("bridge.app.demo", fromlist=["free_port"]).free_port()
     ep = f"tcp/127.0.0.1:{port}"
     for rate in (1.0, 2.0):
@@ -157,8 +173,22 @@ def test_replay_reproduces_recorded_timing_and_rate(sim_log, tmp_path):
         s = open_session(TransportConfig(pair=pair, listen=(ep,)))
         try:
             sub = s.declare_subscriber(f"ammt/{pair}/s2m/state", on)
-            p = cli("replay", str(sim_log), "--topics", "/s2m/state", "--pair", pair,
-                    "--connect", ep, "--rate", str(rate), "--end", "4", "--warmup", "1.0")
+            p = cli(
+                "replay",
+                str(sim_log),
+                "--topics",
+                "/s2m/state",
+                "--pair",
+                pair,
+                "--connect",
+                ep,
+                "--rate",
+                str(rate),
+                "--end",
+                "4",
+                "--warmup",
+                "1.0",
+            )
             assert p.returncode == 0, p.stderr
             time.sleep(0.2)
             sub.undeclare()
@@ -186,16 +216,26 @@ def test_record_a_running_pair(tmp_path):
         pair.start_slave()
         pair.start_master()
         out = tmp_path / "bus.mcap"
-        r = cli("record", "--pair", pair.pair, "--connect", pair.endpoint, "-o", str(out),
-                "--duration", "2.5")
+        r = cli(
+            "record",
+            "--pair",
+            pair.pair,
+            "--connect",
+            pair.endpoint,
+            "-o",
+            str(out),
+            "--duration",
+            "2.5",
+        )
         assert r.returncode == 0, r.stderr
     finally:
         pair.close()
     with open(out, "rb") as fh:
         topics = {}
         for _, ch, _m in make_reader(fh).iter_messages():
-            topics[(ch.topic, ch.metadata["direction"])] = topics.get(
-                (ch.topic, ch.metadata["direction"]), 0) + 1
+            topics[(ch.topic, ch.metadata["direction"])] = (
+                topics.get((ch.topic, ch.metadata["direction"]), 0) + 1
+            )
     assert topics[("/m2s/state", "bus")] > 1000
     assert topics[("/s2m/state", "bus")] > 500
     assert topics[("/s2m/telemetry", "bus")] > 5
@@ -214,8 +254,7 @@ def test_export_foxglove_and_report(sim_log, tmp_path):
             props = json.loads(schema.data)["properties"]
             assert set(obj) == set(props)
             seen.add(ch.topic)
-    assert {"/master/tick", "/slave/tick", "/master/tx/m2s/state",
-            "/slave/rx/m2s/state"} <= seen
+    assert {"/master/tick", "/slave/tick", "/master/tx/m2s/state", "/slave/rx/m2s/state"} <= seen
     rep = tmp_path / "report"
     r = cli("report", str(sim_log), "-o", str(rep))
     assert r.returncode == 0, r.stderr

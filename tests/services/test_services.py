@@ -42,13 +42,28 @@ def read_csv(path):
 
 def test_demo_end_to_end_two_processes(tmp_path):
     """`ammt demo`: 50 ms each way, press task; contact, continuous force, stable, exit 0."""
-    p = subprocess.run([sys.executable, "-m", "bridge.cli", "demo", "--json", "--out",
-                        str(tmp_path)], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "demo", "--json", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 0, p.stderr + (tmp_path / "master.log").read_text()[-3000:]
     s = json.loads(p.stdout)
-    for key in ("stable", "e_em", "e_te", "max_force_jump_N", "delay_m2s_ms_p50",
-                "delay_m2s_ms_p99", "delay_s2m_ms_p50", "delay_s2m_ms_p99", "master_rate_hz",
-                "master_lateness_us_p99", "rejected", "watchdog_events"):
+    for key in (
+        "stable",
+        "e_em",
+        "e_te",
+        "max_force_jump_N",
+        "delay_m2s_ms_p50",
+        "delay_m2s_ms_p99",
+        "delay_s2m_ms_p50",
+        "delay_s2m_ms_p99",
+        "master_rate_hz",
+        "master_lateness_us_p99",
+        "rejected",
+        "watchdog_events",
+    ):
         assert key in s, key
     assert s["master_exit"] == 0 and s["slave_exit"] == 0
     assert s["stable"] is True
@@ -101,17 +116,38 @@ def _variants(ok, tag: int, changes) -> list[bytes]:
 
 def _bad_s2m() -> list[bytes]:
     ok = SlaveToMaster(10**9, 1, 300.0, 1, 1, True, 0.0, 1.0, (0.0, 0.0, 0.0), 2, 5)
-    return _variants(ok, 2, [
-        ("k", -5.0), ("k", 1e12), ("k", float("nan")), ("k", "stiff"), ("segment", 1.5),
-        ("f_e", float("inf")), ("x_s", (float("nan"), 0.0, 0.0)), ("slave_mode", 77),
-        ("contact", 1)])
+    return _variants(
+        ok,
+        2,
+        [
+            ("k", -5.0),
+            ("k", 1e12),
+            ("k", float("nan")),
+            ("k", "stiff"),
+            ("segment", 1.5),
+            ("f_e", float("inf")),
+            ("x_s", (float("nan"), 0.0, 0.0)),
+            ("slave_mode", 77),
+            ("contact", 1),
+        ],
+    )
 
 
 def _bad_m2s() -> list[bytes]:
     ok = MasterToSlave(10**9, 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, True, 5)
-    return _variants(ok, 1, [
-        ("f_md", float("nan")), ("f_md", 1e9), ("x_m", (0.0, 1e3, 0.0)), ("x_m", "here"),
-        ("v_m", (float("inf"), 0.0, 0.0)), ("rendering", 3), ("seq", -1)])
+    return _variants(
+        ok,
+        1,
+        [
+            ("f_md", float("nan")),
+            ("f_md", 1e9),
+            ("x_m", (0.0, 1e3, 0.0)),
+            ("x_m", "here"),
+            ("v_m", (float("inf"), 0.0, 0.0)),
+            ("rendering", 3),
+            ("seq", -1),
+        ],
+    )
 
 
 def test_malformed_input_is_rejected_counted_and_harmless(pair_factory):
@@ -156,13 +192,17 @@ def test_watchdog_kill_slave_mid_contact_then_restart(pair_factory):
     t_kill = time.monotonic_ns()
     os.kill(pair.slave.pid, signal.SIGKILL)
     pair.slave.wait()
-    st = pair.wait_master_state(lambda s: s["watchdog"]["tripped"] and s["f_m"] == 0.0, 5,
-                                "zero force after the kill")
+    st = pair.wait_master_state(
+        lambda s: s["watchdog"]["tripped"] and s["f_m"] == 0.0, 5, "zero force after the kill"
+    )
     assert st["watchdog"]["events"] >= 1
     time.sleep(0.5)
     pair.start_slave()  # same endpoint and pair: the master carries on without a restart
-    pair.wait_master_state(lambda s: not s["watchdog"]["tripped"] and s["model_updates"] > 0
-                           and s["f_m"] > 1.0, 30, "force again with the new slave")
+    pair.wait_master_state(
+        lambda s: not s["watchdog"]["tripped"] and s["model_updates"] > 0 and s["f_m"] > 1.0,
+        30,
+        "force again with the new slave",
+    )
     pair.stop("master")
     assert pair.master.returncode == 0
     assert pair.stop("slave") == 0
@@ -177,13 +217,13 @@ def test_watchdog_kill_slave_mid_contact_then_restart(pair_factory):
     assert after[i_trip] and after[i_zero]
     # within the configured ramp: the scale falls by (elapsed time) / ramp each tick, so zero
     # comes at the first tick after the ramp time, however late the loop runs
-    gap = np.max(np.diff(t[i_trip:i_zero + 1]), initial=0.0)
+    gap = np.max(np.diff(t[i_trip : i_zero + 1]), initial=0.0)
     assert t[i_zero] - t[i_trip] <= ramp_ns + gap + 1e6
     # the trip follows the kill (by the 50 ms timeout on an idle machine; the bound here
     # only says "promptly", the machine may be loaded)
     assert t[i_trip] - t_kill <= 1e9
     # force decays monotonically during the ramp (no jump up)
-    ramp = series["f_m"][i_trip:i_zero + 1]
+    ramp = series["f_m"][i_trip : i_zero + 1]
     assert np.all(np.diff(ramp) <= 1e-9)
 
 
@@ -224,19 +264,19 @@ def test_link_delay_changes_at_run_time(pair_factory):
 
 def test_service_errors_are_one_line(tmp_path):
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "bridge.cli", *args],
-                              capture_output=True, text=True, timeout=60)
+        return subprocess.run(
+            [sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True, timeout=60
+        )
 
     cfg = tmp_path / "m.toml"
-    cfg.write_text('[master]\nrate_hz = 9000.0\n')
+    cfg.write_text("[master]\nrate_hz = 9000.0\n")
     p = run("master", "-c", str(cfg))
     assert p.returncode == 2 and "rate_hz" in p.stderr and "Traceback" not in p.stderr
     cfg.write_text('[transport]\npair = "a/b"\n')
     p = run("slave", "-c", str(cfg))
     assert p.returncode == 2 and "pair" in p.stderr
     # no slave: the master gives up with one clear line and exit 1
-    p = run("master", "--pair", "nobody", "--connect", "tcp/127.0.0.1:9", "--wait-peer",
-            "0.5")
+    p = run("master", "--pair", "nobody", "--connect", "tcp/127.0.0.1:9", "--wait-peer", "0.5")
     assert p.returncode == 1 and "no slave answered" in p.stderr
     assert "Traceback" not in p.stderr
 

@@ -20,8 +20,9 @@ def _deterministic(summary: dict) -> dict:
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_same_seed_same_result_bit_for_bit():
@@ -44,8 +45,21 @@ def test_different_seeds_give_different_subjects_and_runs():
 def test_cli_json_is_deterministic(tmp_path):
     outs = []
     for i in range(2):
-        p = run_cli("sim", "--scheme", "mmt", "--delay-ms", "50", "--duration", "6",
-                    "--seed", "3", "--json", "--no-plot", "--out", str(tmp_path / f"r{i}"))
+        p = run_cli(
+            "sim",
+            "--scheme",
+            "mmt",
+            "--delay-ms",
+            "50",
+            "--duration",
+            "6",
+            "--seed",
+            "3",
+            "--json",
+            "--no-plot",
+            "--out",
+            str(tmp_path / f"r{i}"),
+        )
         assert p.returncode == 0, p.stderr
         outs.append(_deterministic(json.loads(p.stdout)))
     assert outs[0] == outs[1]
@@ -53,12 +67,34 @@ def test_cli_json_is_deterministic(tmp_path):
 
 @pytest.mark.slow
 def test_adaptive_250ms_cli_is_stable_without_jumps(tmp_path):
-    p = run_cli("sim", "--scheme", "adaptive", "--task", "press", "--env", "quadratic",
-                "--delay-ms", "250", "--json", "--out", str(tmp_path))
+    p = run_cli(
+        "sim",
+        "--scheme",
+        "adaptive",
+        "--task",
+        "press",
+        "--env",
+        "quadratic",
+        "--delay-ms",
+        "250",
+        "--json",
+        "--out",
+        str(tmp_path),
+    )
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)  # stdout holds exactly one JSON object
-    for key in ("scheme", "delay_ms", "stable", "max_force_jump_N", "e_em", "e_te", "energy_J",
-                "max_abs_force_N", "model_updates", "realtime_factor"):
+    for key in (
+        "scheme",
+        "delay_ms",
+        "stable",
+        "max_force_jump_N",
+        "e_em",
+        "e_te",
+        "energy_J",
+        "max_abs_force_N",
+        "model_updates",
+        "realtime_factor",
+    ):
         assert key in s
     assert s["scheme"] == "adaptive" and s["delay_ms"] == 250
     assert s["stable"] is True
@@ -115,7 +151,7 @@ def test_bad_options_give_one_line_and_exit_2(tmp_path):
     assert p.returncode == 2
     assert "delay_ms" in p.stderr and "Traceback" not in p.stderr
     cfg = tmp_path / "bad.toml"
-    cfg.write_text('[control]\nf_sn = -1.0\n')
+    cfg.write_text("[control]\nf_sn = -1.0\n")
     p = run_cli("sim", "-c", str(cfg), "--out", str(tmp_path))
     assert p.returncode == 2 and "f_sn" in p.stderr and "Traceback" not in p.stderr
     cfg.write_text('[sim]\nschem = "adaptive"\n')
@@ -128,7 +164,7 @@ def test_bad_options_give_one_line_and_exit_2(tmp_path):
 @pytest.mark.slow
 def test_config_file_sets_subject_fields(tmp_path):
     cfg = tmp_path / "s.toml"
-    cfg.write_text('[sim]\nseed = 4\nduration_s = 3.0\n[subject]\nhand_damping = 2.5\n')
+    cfg.write_text("[sim]\nseed = 4\nduration_s = 3.0\n[subject]\nhand_damping = 2.5\n")
     p = run_cli("sim", "-c", str(cfg), "--json", "--no-plot", "--out", str(tmp_path / "o"))
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)

@@ -84,7 +84,7 @@ def test_environment_laws():
     assert QuadraticObject().force((0.0, 0.0, -d), ZERO) == (0.0, 0.0, 4.0)
     assert QuadraticObject().k_e == 2.5e4  # eq. (36): 0.025 N/mm^2
     e_star = 25e3 / (1 - 0.25)
-    expected = 4.0 / 3.0 * e_star * math.sqrt(0.01) * 0.01 ** 1.5
+    expected = 4.0 / 3.0 * e_star * math.sqrt(0.01) * 0.01**1.5
     assert SiliconeBlock().force((0.0, 0.0, -0.01), ZERO)[2] == pytest.approx(expected)
 
 
@@ -93,7 +93,7 @@ def test_viscoelastic_contact_damps_and_never_pulls(name):
     env = make_environment(name)
     p = (0.0, 0.0, -0.005)
     static = env.force(p, ZERO)[2]
-    pressing = env.force(p, (0.0, 0.0, -0.05))[2]   # moving into the object: d_dot > 0
+    pressing = env.force(p, (0.0, 0.0, -0.05))[2]  # moving into the object: d_dot > 0
     releasing = env.force(p, (0.0, 0.0, 0.05))[2]
     assert pressing > static > releasing > 0.0
     # withdrawing faster than 1/alpha would make the law negative: clamped to no force

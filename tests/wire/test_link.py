@@ -26,6 +26,7 @@ N = 20_000  # messages in the statistical tests, one every 1 ms
 
 # --------------------------------------------------------------------------- helpers
 
+
 def drain(shim: LinkShim) -> list[tuple[int, object]]:
     """Every message still in the shim with its exact release time, in release order.
     The schedule depends only on the send() calls, so draining after sending everything
@@ -36,8 +37,9 @@ def drain(shim: LinkShim) -> list[tuple[int, object]]:
     return out
 
 
-def run(settings: LinkSettings, n: int = N, seed: int = 0, period_ns: int = MS,
-        size: int = 64) -> tuple[LinkShim, list[tuple[int, int, int]]]:
+def run(
+    settings: LinkSettings, n: int = N, seed: int = 0, period_ns: int = MS, size: int = 64
+) -> tuple[LinkShim, list[tuple[int, int, int]]]:
     """Send message i = (i, t_send) at i * period; return the shim and the deliveries as
     (release time, i, t_send) in release order."""
     shim: LinkShim = LinkShim(settings, seed=seed)
@@ -72,6 +74,7 @@ def se_prop(p: float, n: int) -> float:
 
 # --------------------------------------------------------------------------- delay, jitter, loss
 
+
 def test_delay_jitter_loss_statistics():
     s = LinkSettings(delay_ms=50, jitter_ms=5, loss=0.1)
     shim, out = run(s, seed=1)
@@ -88,8 +91,14 @@ def test_delay_jitter_loss_statistics():
     # Independent jitter: lag-1 autocorrelation ~ 0 with SE 1/sqrt(n).
     r1 = np.corrcoef(d[:-1], d[1:])[0, 1]
     assert abs(r1) < 5 / math.sqrt(n_ok)
-    assert shim.counters() == {"sent": N, "dropped": N - n_ok, "duplicated": 0,
-                               "reordered": 0, "delivered": n_ok, "in_flight": 0}
+    assert shim.counters() == {
+        "sent": N,
+        "dropped": N - n_ok,
+        "duplicated": 0,
+        "reordered": 0,
+        "delivered": n_ok,
+        "in_flight": 0,
+    }
 
 
 def test_constant_delay_is_exact():
@@ -168,8 +177,9 @@ def test_pareto_jitter_keeps_std():
 @pytest.mark.parametrize("corr", [0.0, 0.9])
 def test_jitter_never_gives_a_negative_delay(dist, corr):
     # 1 ms delay with 5 ms jitter: without the clamp a large share would be negative
-    shim, out = run(LinkSettings(delay_ms=1, jitter_ms=5, jitter_dist=dist, jitter_corr=corr),
-                    n=5000, seed=5)
+    shim, out = run(
+        LinkSettings(delay_ms=1, jitter_ms=5, jitter_dist=dist, jitter_corr=corr), n=5000, seed=5
+    )
     d = np.array([t - ts for t, _, ts in out])
     assert len(d) == 5000
     assert d.min() >= 0
@@ -177,10 +187,13 @@ def test_jitter_never_gives_a_negative_delay(dist, corr):
     assert shim.reordered == 0
 
 
-@pytest.mark.parametrize("rho", [
-    0.0,
-    0.9,  # regression: the AR(1) state starts from its stationary distribution
-])
+@pytest.mark.parametrize(
+    "rho",
+    [
+        0.0,
+        0.9,  # regression: the AR(1) state starts from its stationary distribution
+    ],
+)
 def test_first_message_jitter_has_configured_std(rho):
     # Across 2000 seeds the first message's delay should have the configured 5 ms std:
     # SE(s) = 5 / sqrt(2 * 2000) = 0.079 ms, 5 SE = 0.40 ms.
@@ -194,6 +207,7 @@ def test_first_message_jitter_has_configured_std(rho):
 
 
 # --------------------------------------------------------------------------- duplicate, reorder
+
 
 def test_duplicate_rate():
     p = 0.2
@@ -249,6 +263,7 @@ def test_reorder_with_duplicates_counts_copies():
 
 # --------------------------------------------------------------------------- rate limit
 
+
 def test_rate_limit_spaces_a_burst():
     size, rate_kbps = 125, 100.0  # 125 bytes * 8 / 100 kbit/s = 10 ms per message
     tx_ns = size * 8 / (rate_kbps * 1e3) * 1e9
@@ -282,6 +297,7 @@ def test_rate_limit_idle_link_adds_only_transmission_time():
 
 # --------------------------------------------------------------------------- correlated loss
 
+
 def test_correlated_loss_comes_in_longer_runs():
     # loss = 0.5 is where netem's correlation rule keeps the rate (the correlated uniform
     # stays centred on 0.5), so the two runs have the same loss rate.
@@ -292,10 +308,12 @@ def test_correlated_loss_comes_in_longer_runs():
     # mean run length (~3 here), so allow 5 * sqrt(3) SE.
     assert abs(li.mean() - 0.5) < 5 * se_prop(0.5, N)
     assert abs(lc.mean() - 0.5) < 5 * math.sqrt(3) * se_prop(0.5, N)
+
     # Independent loss: P(lost | previous lost) = p, estimated from ~10000 pairs with
     # SE = sqrt(p(1-p)/n_lost) = 0.005; correlated loss must be well above it.
     def p_ll(mask):
         return mask[1:][mask[:-1]].mean(), int(mask[:-1].sum())
+
     pi, ni = p_ll(li)
     pc, _ = p_ll(lc)
     assert abs(pi - li.mean()) < 5 * se_prop(0.5, ni)
@@ -332,6 +350,7 @@ def test_correlated_loss_keeps_the_configured_rate():
 
 # --------------------------------------------------------------------------- settings
 
+
 @pytest.mark.parametrize("name", ["delay_ms", "jitter_ms", "rate_kbps"])
 @pytest.mark.parametrize("bad", [-1.0, -1e-9, math.nan, math.inf, "5", None], ids=repr)
 def test_settings_reject_bad_non_negative_numbers(name, bad):
@@ -346,8 +365,9 @@ def test_settings_reject_huge_delay():
 
 
 @pytest.mark.parametrize("name", ["jitter_corr", "loss", "loss_corr", "duplicate", "reorder"])
-@pytest.mark.parametrize("bad", [-0.1, -1e-12, 1.0000001, 2, math.nan, math.inf, "0.5", None],
-                         ids=repr)
+@pytest.mark.parametrize(
+    "bad", [-0.1, -1e-12, 1.0000001, 2, math.nan, math.inf, "0.5", None], ids=repr
+)
 def test_settings_reject_bad_probabilities(name, bad):
     with pytest.raises(ValueError, match=name):
         LinkSettings(**{name: bad})
@@ -425,8 +445,16 @@ def test_settings_change_applies_to_later_messages():
 
 # --------------------------------------------------------------------------- pop_due, seeds
 
-MESSY = LinkSettings(delay_ms=20, jitter_ms=8, jitter_dist="pareto", jitter_corr=0.3,
-                     loss=0.05, duplicate=0.05, reorder=0.05, rate_kbps=2000)
+MESSY = LinkSettings(
+    delay_ms=20,
+    jitter_ms=8,
+    jitter_dist="pareto",
+    jitter_corr=0.3,
+    loss=0.05,
+    duplicate=0.05,
+    reorder=0.05,
+    rate_kbps=2000,
+)
 
 
 def _send_messy(seed: int, n: int = 3000) -> LinkShim:
@@ -483,6 +511,7 @@ def test_same_seed_same_schedule():
 
 # --------------------------------------------------------------------------- ShimPump
 
+
 class Recorder:
     def __init__(self) -> None:
         self.got: list[tuple[int, bytes, int]] = []  # (monotonic ns, payload, thread id)
@@ -510,8 +539,7 @@ def test_pump_delays_every_message_and_is_never_early():
             time.sleep(0.002)
         rec.wait_for(n)
         assert [p for _, p, _ in rec.got] == [i.to_bytes(2, "big") for i in range(n)]
-        late = np.array([t - ts - 30 * MS for (t, _, _), ts in zip(rec.got, t_submit,
-                                                                   strict=True)])
+        late = np.array([t - ts - 30 * MS for (t, _, _), ts in zip(rec.got, t_submit, strict=True)])
         assert late.min() >= 0  # none early
         # The pump thread publishes (submit() itself only when a message is already due as it
         # is called, i.e. the thread had not woken yet: possible on a loaded machine).
@@ -616,12 +644,17 @@ def test_pump_counts_put_errors_and_carries_on():
 
 # --------------------------------------------------------------------------- parse_link_query
 
+
 def test_parse_link_query_parameters():
-    assert parse_link_query("delay_ms=100;jitter_ms=5", None) == {"delay_ms": 100.0,
-                                                                  "jitter_ms": 5.0}
+    assert parse_link_query("delay_ms=100;jitter_ms=5", None) == {
+        "delay_ms": 100.0,
+        "jitter_ms": 5.0,
+    }
     assert parse_link_query("delay_ms=100&loss=0.1", None) == {"delay_ms": 100.0, "loss": 0.1}
     assert parse_link_query("jitter_dist=pareto;jitter_ms=2", b"") == {
-        "jitter_dist": "pareto", "jitter_ms": 2.0}
+        "jitter_dist": "pareto",
+        "jitter_ms": 2.0,
+    }
     assert parse_link_query("", None) == {}
     changes = parse_link_query("delay_ms=100;jitter_ms=5", None)
     s = LinkSettings().replace(**changes)
@@ -635,8 +668,9 @@ def test_parse_link_query_json_payload():
     assert parse_link_query("delay_ms=10", body)["delay_ms"] == 10.0
 
 
-@pytest.mark.parametrize("params", ["delay_ms=abc", "delay_ms=", "loss=0.1;jitter_ms=5ms",
-                                    "delay_ms"])
+@pytest.mark.parametrize(
+    "params", ["delay_ms=abc", "delay_ms=", "loss=0.1;jitter_ms=5ms", "delay_ms"]
+)
 def test_parse_link_query_bad_number(params):
     with pytest.raises(ValueError, match="not a number"):
         parse_link_query(params, None)

@@ -1,4 +1,5 @@
-"""The msgpack wire schema (`bridge.wire.messages`) and the receive inbox (`bridge.net.transport.Inbox`).
+"""The msgpack wire schema (`bridge.wire.messages`) and the receive inbox
+(`bridge.net.transport.Inbox`).
 
 Every message type is driven from its own SPEC, so a field added to a SPEC is covered by the
 round trip and by every per-field reject below without editing this file.
@@ -37,6 +38,7 @@ HYP = settings(deadline=None, max_examples=200)
 
 # --------------------------------------------------------------------------- helpers
 
+
 def _field_strategy(kind: str, lo: float, hi: float) -> st.SearchStrategy:
     if kind == "int":
         return st.integers(int(lo), int(hi))
@@ -70,8 +72,11 @@ def valid(cls: type):
 
 def wire_list(msg) -> list:
     """The array that `to_wire` packs, as a mutable list: [version, tag, field, ...]."""
-    return [SCHEMA_VERSION, msg.TAG, *(list(v) if isinstance(v, tuple) else v
-                                       for v in astuple(msg))]
+    return [
+        SCHEMA_VERSION,
+        msg.TAG,
+        *(list(v) if isinstance(v, tuple) else v for v in astuple(msg)),
+    ]
 
 
 def pack(obj) -> bytes:
@@ -88,8 +93,12 @@ def kind_of(cls: type, data: bytes) -> str:
 
 def fields_of(kinds: tuple[str, ...]) -> list[tuple[type, int, str]]:
     """(cls, index in the wire array, field name) of every field of the given kinds."""
-    return [(cls, 2 + i, name) for cls in CLASSES
-            for i, (name, k, _, _) in enumerate(cls.SPEC) if k in kinds]
+    return [
+        (cls, 2 + i, name)
+        for cls in CLASSES
+        for i, (name, k, _, _) in enumerate(cls.SPEC)
+        if k in kinds
+    ]
 
 
 def _ids(params) -> list[str]:
@@ -111,6 +120,7 @@ def test_spec_matches_dataclass_fields():
 
 
 # --------------------------------------------------------------------------- round trip
+
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
 @HYP
@@ -159,6 +169,7 @@ def test_a_message_is_not_read_as_another_type():
 
 # --------------------------------------------------------------------------- fuzzing
 
+
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
 @HYP
 @given(data=st.binary(max_size=2 * MAX_MESSAGE_BYTES))
@@ -173,11 +184,17 @@ def test_random_bytes_only_raise_wire_error(cls, data):
         assert type(m) is cls and cls.from_wire(m.to_wire()) == m
 
 
-_leaf = (st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1)
-         | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=70)
-         | st.binary(max_size=4))
-_msgpack_values = _leaf | st.lists(_leaf, max_size=4) | st.dictionaries(
-    st.text(max_size=2), _leaf, max_size=2)
+_leaf = (
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=70)
+    | st.binary(max_size=4)
+)
+_msgpack_values = (
+    _leaf | st.lists(_leaf, max_size=4) | st.dictionaries(st.text(max_size=2), _leaf, max_size=2)
+)
 
 
 @HYP
@@ -219,6 +236,7 @@ def test_corrupted_valid_message_only_raises_wire_error(cls, data):
 
 # --------------------------------------------------------------------------- per-field rejects
 
+
 def _with(cls: type, idx: int, value) -> bytes:
     lst = wire_list(valid(cls))
     lst[idx] = value
@@ -244,8 +262,19 @@ def test_bool_field_wrong_type(cls, idx, name, bad):
 
 
 @pytest.mark.parametrize("cls,idx,name", VEC_FIELDS, ids=_ids(VEC_FIELDS))
-@pytest.mark.parametrize("bad", [1.0, [0.0, 0.0], [0.0, 0.0, 0.0, 0.0], ["0", 0.0, 0.0],
-                                 [0.0, True, 0.0], [0.0, 0.0, None], "abc"], ids=repr)
+@pytest.mark.parametrize(
+    "bad",
+    [
+        1.0,
+        [0.0, 0.0],
+        [0.0, 0.0, 0.0, 0.0],
+        ["0", 0.0, 0.0],
+        [0.0, True, 0.0],
+        [0.0, 0.0, None],
+        "abc",
+    ],
+    ids=repr,
+)
 def test_vector_field_wrong_type(cls, idx, name, bad):
     assert kind_of(cls, _with(cls, idx, bad)) == "type"
 
@@ -286,8 +315,9 @@ def test_numeric_field_just_outside_range(cls, idx, name):
 K_IDX = 2 + [n for n, *_ in SlaveToMaster.SPEC].index("k")
 
 
-@pytest.mark.parametrize("k", [-1.0, -1e-300, -STIFFNESS_MAX, STIFFNESS_MAX * 1.000001,
-                               1e300, INT_MAX], ids=repr)
+@pytest.mark.parametrize(
+    "k", [-1.0, -1e-300, -STIFFNESS_MAX, STIFFNESS_MAX * 1.000001, 1e300, INT_MAX], ids=repr
+)
 def test_stiffness_out_of_range(k):
     assert kind_of(SlaveToMaster, _with(SlaveToMaster, K_IDX, k)) == "range"
 
@@ -299,13 +329,16 @@ def test_stiffness_in_range(k):
 
 
 @HYP
-@given(k=st.floats(max_value=-5e-324, allow_infinity=False)
-       | st.floats(min_value=STIFFNESS_MAX, exclude_min=True, allow_infinity=False))
+@given(
+    k=st.floats(max_value=-5e-324, allow_infinity=False)
+    | st.floats(min_value=STIFFNESS_MAX, exclude_min=True, allow_infinity=False)
+)
 def test_stiffness_out_of_range_random(k):
     assert kind_of(SlaveToMaster, _with(SlaveToMaster, K_IDX, k)) == "range"
 
 
 # --------------------------------------------------------------------------- envelope rejects
+
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
 def test_oversized_payload(cls):
@@ -320,8 +353,11 @@ def test_oversized_payload(cls):
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
-@pytest.mark.parametrize("version", [0, SCHEMA_VERSION + 1, -1, 2**64 - 1, float(SCHEMA_VERSION),
-                                     True, "1", None], ids=repr)
+@pytest.mark.parametrize(
+    "version",
+    [0, SCHEMA_VERSION + 1, -1, 2**64 - 1, float(SCHEMA_VERSION), True, "1", None],
+    ids=repr,
+)
 def test_wrong_schema_version(cls, version):
     lst = wire_list(valid(cls))
     lst[0] = version
@@ -377,12 +413,16 @@ def test_trailing_bytes_and_truncation_are_undecodable(cls):
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
 def test_map_instead_of_array(cls):
     m = valid(cls)
-    as_map = {"v": SCHEMA_VERSION, "tag": cls.TAG,
-              **{f.name: getattr(m, f.name) for f in fields(cls)}}
+    as_map = {
+        "v": SCHEMA_VERSION,
+        "tag": cls.TAG,
+        **{f.name: getattr(m, f.name) for f in fields(cls)},
+    }
     assert kind_of(cls, pack(as_map)) == "shape"
 
 
 # --------------------------------------------------------------------------- Inbox
+
 
 def _sample(data: bytes):
     return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data))
@@ -430,10 +470,23 @@ def test_inbox_counts_rejects_and_keeps_newest_valid(caplog):
         assert inbox.received == 0 and heard == []
         assert inbox.rejected == Counter(repeats)
 
-        m1 = MasterToSlave(seq=1, t_send_ns=900_000_000, x_m=(0.0, 0.0, 0.1),
-                           v_m=(0.0, 0.0, 0.0), f_md=1.0, rendering=False)
-        m2 = MasterToSlave(seq=2, t_send_ns=950_000_000, x_m=(0.0, 0.0, 0.2),
-                           v_m=(0.0, 0.0, 0.0), f_md=2.0, rendering=True, boot=7)
+        m1 = MasterToSlave(
+            seq=1,
+            t_send_ns=900_000_000,
+            x_m=(0.0, 0.0, 0.1),
+            v_m=(0.0, 0.0, 0.0),
+            f_md=1.0,
+            rendering=False,
+        )
+        m2 = MasterToSlave(
+            seq=2,
+            t_send_ns=950_000_000,
+            x_m=(0.0, 0.0, 0.2),
+            v_m=(0.0, 0.0, 0.0),
+            f_md=2.0,
+            rendering=True,
+            boot=7,
+        )
         inbox.on_sample(_sample(m1.to_wire()))
         clock.advance_to(1_010_000_000)
         inbox.on_sample(_sample(m2.to_wire()))
@@ -455,13 +508,13 @@ def test_inbox_counts_rejects_and_keeps_newest_valid(caplog):
     assert st_["rejected"] == {k: n + 1 for k, n in repeats.items()}
     assert st_["rejected_total"] == sum(repeats.values()) + len(bad)
 
-    warned = [r for r in caplog.records if r.name == "ammt.transport"
-              and r.levelno == logging.WARNING]
+    warned = [
+        r for r in caplog.records if r.name == "ammt.transport" and r.levelno == logging.WARNING
+    ]
     assert len(warned) == len(KINDS)  # one per kind, however many of each came in
     for r in warned:
         assert "m2s-test" in r.getMessage()
-    kinds_warned = Counter(next(k for k in KINDS if f"({k}:" in r.getMessage())
-                           for r in warned)
+    kinds_warned = Counter(next(k for k in KINDS if f"({k}:" in r.getMessage()) for r in warned)
     assert kinds_warned == Counter(dict.fromkeys(KINDS, 1))
 
 

@@ -27,10 +27,20 @@ HERE = Path(__file__).resolve().parent
 C_SOURCE = HERE / "libdrd.c"
 FAKE_VERSION = "3.17.0"
 SONAME = "libdrd.so.3"
-CFLAGS = ["-std=c11", "-D_POSIX_C_SOURCE=200809L", "-O1", "-fPIC", "-shared",
-          "-fvisibility=hidden", "-Wall", "-Wextra", "-Wno-unused-parameter",
-          "-Werror=implicit-function-declaration", "-Werror=return-type",
-          "-Werror=incompatible-pointer-types"]
+CFLAGS = [
+    "-std=c11",
+    "-D_POSIX_C_SOURCE=200809L",
+    "-O1",
+    "-fPIC",
+    "-shared",
+    "-fvisibility=hidden",
+    "-Wall",
+    "-Wextra",
+    "-Wno-unused-parameter",
+    "-Werror=implicit-function-declaration",
+    "-Werror=return-type",
+    "-Werror=incompatible-pointer-types",
+]
 
 
 class BuildError(RuntimeError):

@@ -55,8 +55,11 @@ CTYPE_TO_C = {
 }
 
 # A definition in libdrd.c: `FDAPI <return type> <name>(<parameters>)` on one line.
-FDAPI_RE = re.compile(r"^FDAPI\s+(?P<ret>[\w\s\*]+?)\s*\b(?P<name>(?:dhd|drd)\w+)\s*"
-                      r"\((?P<params>[^)]*)\)", re.MULTILINE)
+FDAPI_RE = re.compile(
+    r"^FDAPI\s+(?P<ret>[\w\s\*]+?)\s*\b(?P<name>(?:dhd|drd)\w+)\s*"
+    r"\((?P<params>[^)]*)\)",
+    re.MULTILINE,
+)
 
 
 @dataclass
@@ -102,17 +105,22 @@ def declared_symbols(pkg: Path | None = None) -> dict[str, Decl]:
     for path in sorted(pkg.rglob("*.py")):
         rel = str(path.relative_to(pkg))
         tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
-        nodes = sorted((n for n in ast.walk(tree) if hasattr(n, "lineno")),
-                       key=lambda n: (n.lineno, n.col_offset))
+        nodes = sorted(
+            (n for n in ast.walk(tree) if hasattr(n, "lineno")),
+            key=lambda n: (n.lineno, n.col_offset),
+        )
         for node in nodes:
             if isinstance(node, ast.Attribute) and SYMBOL_RE.match(node.attr):
                 decls.setdefault(node.attr, Decl()).files.add(rel)
             if not (isinstance(node, ast.Assign) and len(node.targets) == 1):
                 continue
             tgt = node.targets[0]
-            if not (isinstance(tgt, ast.Attribute) and tgt.attr in ("argtypes", "restype")
-                    and isinstance(tgt.value, ast.Attribute)
-                    and SYMBOL_RE.match(tgt.value.attr)):
+            if not (
+                isinstance(tgt, ast.Attribute)
+                and tgt.attr in ("argtypes", "restype")
+                and isinstance(tgt.value, ast.Attribute)
+                and SYMBOL_RE.match(tgt.value.attr)
+            ):
                 continue
             name, kind = tgt.value.attr, tgt.attr
             d = decls.setdefault(name, Decl())
@@ -166,8 +174,9 @@ def c_prototypes(source: str | None = None) -> dict[str, tuple[str, tuple[str, .
     return out
 
 
-def check_source(decls: dict[str, Decl],
-                 protos: dict[str, tuple[str, tuple[str, ...]]]) -> list[str]:
+def check_source(
+    decls: dict[str, Decl], protos: dict[str, tuple[str, tuple[str, ...]]]
+) -> list[str]:
     """Problems between the package's declarations and libdrd.c's definitions."""
     problems = []
     for name, d in sorted(decls.items()):
@@ -179,16 +188,18 @@ def check_source(decls: dict[str, Decl],
             problems.append(f"{name}: returns {ret}, the package expects {d.c_return()}")
         want = d.c_args()
         if want is not None and args != want:
-            problems.append(f"{name}: takes ({', '.join(args)}), the package declares "
-                            f"({', '.join(want)})")
+            problems.append(
+                f"{name}: takes ({', '.join(args)}), the package declares ({', '.join(want)})"
+            )
     return problems
 
 
 def check_library(decls: dict[str, Decl], lib_path: str | Path) -> list[str]:
     """Symbols the package needs that the built library does not export."""
     lib = ctypes.CDLL(str(lib_path))
-    return [f"{name}: not exported by {lib_path}" for name in sorted(decls)
-            if not hasattr(lib, name)]
+    return [
+        f"{name}: not exported by {lib_path}" for name in sorted(decls) if not hasattr(lib, name)
+    ]
 
 
 def stub(name: str, d: Decl) -> str:
