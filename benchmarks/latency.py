@@ -29,7 +29,8 @@ import zenoh
 from master_work import run_master_loop
 
 from bridge.app.demo import free_port
-from bridge.net.transport import Inbox, ShimPump, TransportConfig, control_publisher, open_session
+from bridge.net.inbox import Inbox
+from bridge.net.transport import ShimPump, TransportConfig, control_publisher, open_session
 from bridge.wire.link import LinkSettings
 from bridge.wire.messages import MasterToSlave
 

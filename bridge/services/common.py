@@ -110,7 +110,7 @@ class ServiceBase:
         spin_us: float = 200.0,
         send_every: int = 1,
     ) -> None:
-        from bridge.net.transport import Inbox
+        from bridge.net.inbox import Inbox
         from bridge.services.loop import PeriodicLoop
 
         self.cfg, self.out, self.log_path = cfg, out, log_path

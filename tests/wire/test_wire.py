@@ -1,5 +1,5 @@
 """The msgpack wire schema (`bridge.wire.messages`) and the receive inbox
-(`bridge.net.transport.Inbox`).
+(`bridge.net.inbox.Inbox`).
 
 Every message type is driven from its own SPEC, so a field added to a SPEC is covered by the
 round trip and by every per-field reject below without editing this file.
@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.net.transport import Inbox
+from bridge.net.inbox import Inbox
 from bridge.wire.clock import VirtualClock
 from bridge.wire.messages import (
     INT_MAX,
