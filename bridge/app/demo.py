@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 
 def free_port() -> int:
@@ -66,26 +67,26 @@ def service_cmd(role: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", "bridge.cli", role, *args]
 
 
-def run_demo(
+def _service_args(
+    pair: str,
+    endpoint: str,
     out: Path,
-    scheme: str = "adaptive",
-    delay_ms: float = 50.0,
-    task: str = "press",
-    duration_s: float = 20.0,
-    seed: int = 0,
-    master_rate_hz: float = 1000.0,
-    master_config: str | None = None,
-    slave_config: str | None = None,
-    extra_master: list[str] | None = None,
-    extra_slave: list[str] | None = None,
-    say=lambda s: print(s, file=sys.stderr, flush=True),
-) -> tuple[int, dict]:
-    """Run the demo; returns (exit code, summary). Logs and per-service outputs go to out/."""
-    out.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    pair = f"demo{os.getpid()}x{port}"
-    endpoint = f"tcp/127.0.0.1:{port}"
+    scheme: str,
+    delay_ms: float,
+    task: str,
+    duration_s: float,
+    seed: int,
+    master_rate_hz: float,
+    master_config: str | None,
+    slave_config: str | None,
+    extra_master: list[str] | None,
+    extra_slave: list[str] | None,
+) -> tuple[list[str], list[str]]:
+    """The command lines of `ammt slave` and `ammt master` (without the command). Both get
+    the run's fresh pair key (`out/pair.key`, made by `run_demo`)."""
     common = [
+        "--key",
+        str(out / "pair.key"),
         "--pair",
         pair,
         "--scheme",
@@ -123,6 +124,108 @@ def run_demo(
         str(out / "master.mcap"),
         *(extra_master or []),
     ]
+    return slave_args, master_args
+
+
+def check_demo(
+    scheme: str = "adaptive",
+    delay_ms: float = 50.0,
+    task: str = "press",
+    duration_s: float = 20.0,
+    seed: int = 0,
+    master_rate_hz: float = 1000.0,
+    master_config: str | None = None,
+    slave_config: str | None = None,
+    extra_master: list[str] | None = None,
+    extra_slave: list[str] | None = None,
+) -> None:
+    """Load the slave's and the master's configs as their processes will (their command
+    lines parsed, the flags applied, the registry's checks), and the stand-ins' when the slave
+    config wants them: `ConfigError` before anything starts, nothing written, no socket."""
+    import contextlib
+    import io
+
+    from bridge.app.cli import build_parser
+    from bridge.app.cli.services import load_service_config
+    from bridge.wire.config import ConfigError
+
+    slave_args, master_args = _service_args(
+        "demo",
+        "tcp/127.0.0.1:7447",  # a placeholder: run_demo picks a free port after the check
+        Path("demo-out"),
+        scheme,
+        delay_ms,
+        task,
+        duration_s,
+        seed,
+        master_rate_hz,
+        master_config,
+        slave_config,
+        extra_master,
+        extra_slave,
+    )
+    parser = build_parser()
+    cfgs = {}
+    for role, argv in (("slave", slave_args), ("master", master_args)):
+        err = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(err):
+                args = parser.parse_args([role, *argv])
+        except SystemExit:
+            last = (err.getvalue().strip().splitlines() or ["bad arguments"])[-1]
+            raise ConfigError(f"the {role}'s command line: {last}") from None
+        try:
+            cfgs[role] = load_service_config(args, role)
+        except ConfigError as e:
+            raise ConfigError(
+                f"the {role}'s config: {e}", detail=f"the {role}'s {e.detail}"
+            ) from None
+    if slave_config and _wants_standins(slave_config):
+        robot, sensor = cfgs["slave"].robot.driver, cfgs["slave"].sensor.driver
+        if robot != "fri" or sensor != "netft":
+            raise ConfigError(
+                f'{slave_config}: [standins] are for [robot] driver = "fri" and [sensor] '
+                f'driver = "netft" (got {robot}, {sensor})'
+            )
+
+
+def run_demo(
+    out: Path,
+    scheme: str = "adaptive",
+    delay_ms: float = 50.0,
+    task: str = "press",
+    duration_s: float = 20.0,
+    seed: int = 0,
+    master_rate_hz: float = 1000.0,
+    master_config: str | None = None,
+    slave_config: str | None = None,
+    extra_master: list[str] | None = None,
+    extra_slave: list[str] | None = None,
+    say=lambda s: print(s, file=sys.stderr, flush=True),
+) -> tuple[int, dict]:
+    """Run the demo; returns (exit code, summary). Logs and per-service outputs go to out/.
+    Both services' configs are checked first (`check_demo`: `ConfigError`, nothing started)."""
+    settings: dict[str, Any] = dict(
+        scheme=scheme,
+        delay_ms=delay_ms,
+        task=task,
+        duration_s=duration_s,
+        seed=seed,
+        master_rate_hz=master_rate_hz,
+        master_config=master_config,
+        slave_config=slave_config,
+        extra_master=extra_master,
+        extra_slave=extra_slave,
+    )
+    check_demo(**settings)
+    out.mkdir(parents=True, exist_ok=True)
+    from bridge.wire.auth import generate_key
+
+    generate_key(out / "pair.key")  # a fresh pair key per run: every message authenticated
+    port = free_port()
+    pair = f"demo{os.getpid()}x{port}"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    slave_args, master_args = _service_args(pair, endpoint, out, **settings)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     slave_log, master_log = out / "slave.log", out / "master.log"
     standins = None

@@ -17,6 +17,7 @@ from bridge.control.force_models import (
     ForceModel,
     rate_limit,
 )
+from bridge.control.limits import ModelRateLimit, SafetyLimits, StiffnessLimit
 from bridge.control.params import ControlParams, Scheme
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
@@ -72,6 +73,8 @@ class MasterController:
         self.v_m: Vec3 = (0.0, 0.0, 0.0)
         self.seq = 0
         self.rejected_stale = 0
+        self.k_limit: StiffnessLimit | None = None
+        self.model_rate: ModelRateLimit | None = None
 
     @property
     def mode(self) -> MasterMode:
@@ -83,6 +86,22 @@ class MasterController:
         if self.fmu_step is not None:
             f = rate_limit(self.f_m, f, self.fmu_step)
         return f
+
+    def set_limits(self, limits: SafetyLimits) -> None:
+        """Guard this master with receive-side limits (`bridge.control.limits`): a received
+        stiffness is clamped into [k_min, k_max] (non-finite or <= 0: ignored), and the
+        rendered force changes by at most the model rate limit per sample. The jumps
+        reported are the model's, before the rate limit."""
+        self.k_limit = StiffnessLimit(self.p.k_min, self.p.k_max)
+        self.model_rate = limits.model_rate_limit()
+
+    def limit_counts(self) -> dict[str, dict[str, int]]:
+        out: dict[str, dict[str, int]] = {}
+        if self.k_limit is not None:
+            out["stiffness"] = self.k_limit.counts()
+        if self.model_rate is not None:
+            out["model_rate"] = self.model_rate.counts()
+        return out
 
     def _apply(self, msg: SlaveToMaster, x_m: float) -> ModelChange | None:
         """Apply one slave message to the model; what it changed, if anything."""
@@ -98,10 +117,16 @@ class MasterController:
         key = (msg.episode, msg.segment)
         if key == self.applied or msg.segment < 1:
             return None
+        k = msg.k
+        if self.k_limit is not None:
+            limited = self.k_limit.apply(k)
+            if limited is None:
+                return None
+            k = limited
         if m.forgets_contact and msg.episode != self.applied[0]:
             m.reset()
         self.applied = key
-        m.on_update(msg.k, x_m, msg.x_contact, msg.f_e)
+        m.on_update(k, x_m, msg.x_contact, msg.f_e)
         return ModelChange.UPDATE
 
     def step(self, p_m: Vec3, v_m: Vec3, msg: SlaveToMaster | None) -> Vec3:
@@ -138,18 +163,24 @@ class MasterController:
         f_md = self.model.force(x_m)
         self.f_md = f_md
         f = self._render(f_md)
+        if self.model_rate is not None:
+            f = self.model_rate.step(f, self.dt)
         self.f_m = f
         return (f * n[0], f * n[1], f * n[2])
 
-    def message(self, t_ns: int) -> MasterToSlave:
-        """The m2s message for the state after the last `step`."""
+    def message(self, t_ns: int, scale: float = 1.0) -> MasterToSlave:
+        """The m2s message for the state after the last `step`. `scale` is the share of the
+        force the device renders (the master's watchdog ramps it down when the slave falls
+        silent): the force command carries the same share, so the slave is never asked for
+        a force the operator does not feel."""
         self.seq += 1
+        f_md = min(max(self.f_md, 0.0), self.f_max)
         return MasterToSlave(
             self.seq,
             t_ns,
             self.p_m,
             self.v_m,
-            min(max(self.f_md, 0.0), self.f_max),
+            f_md if scale == 1.0 else f_md * scale,
             self.model.active,
             self.boot,
         )

@@ -61,18 +61,39 @@ class ControlParams:
     """Safety cap on the force rendered to the master (N)."""
 
     def __post_init__(self) -> None:
+        from bridge.wire.config import check_number
+
         self.scheme = Scheme(self.scheme)
+        if len(self.normal) != 3:
+            raise ValueError(f"normal must be a non-zero 3-vector, got {self.normal}")
+        for c in self.normal:
+            try:
+                check_number("normal", c)
+            except ValueError:
+                raise ValueError(
+                    f"normal = {self.normal}: each component must be a finite number"
+                ) from None
         n = tuple(float(c) for c in self.normal)
         norm = math.sqrt(sum(c * c for c in n))
-        if len(n) != 3 or not norm > 0 or not math.isfinite(norm):
+        if not norm > 0 or not math.isfinite(norm):
             raise ValueError(f"normal must be a non-zero 3-vector, got {self.normal}")
         self.normal = (n[0] / norm, n[1] / norm, n[2] / norm)
-        for name in ("f_sn", "k_f", "k0", "k_rate_hz", "fmu_rate_N_per_s", "f_max"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v}")
-        if not 0.0 < self.rls_lambda <= 1.0:
-            raise ValueError(f"rls_lambda must be in (0, 1], got {self.rls_lambda}")
+        # each range holds the defaults with a wide margin: a value outside it is a typo or
+        # a unit mistake (reach_tol in mm, f_max in mN), not a setting
+        check_number("f_sn", self.f_sn, 0.0, 1000.0, lo_open=True, unit="N")
+        check_number("k_f", self.k_f, 0.0, 1.0, lo_open=True, unit="m/(N s)")
+        check_number("rls_lambda", self.rls_lambda, 0.0, 1.0, lo_open=True)
+        check_number("k_min", self.k_min, 0.0, 1e9, lo_open=True, unit="N/m")
+        check_number(
+            "k_max", self.k_max, self.k_min, 1e9, lo_open=True, unit="N/m", lo_name="k_min"
+        )
+        check_number(
+            "k0", self.k0, self.k_min, self.k_max, unit="N/m", lo_name="k_min", hi_name="k_max"
+        )
+        check_number("k_rate_hz", self.k_rate_hz, 0.1, 10_000.0, unit="Hz")
+        check_number("fmu_rate_N_per_s", self.fmu_rate_N_per_s, 0.0, 1e6, lo_open=True, unit="N/s")
+        check_number("reach_tol", self.reach_tol, 0.0, 0.1, lo_open=True, unit="m")
+        check_number("f_max", self.f_max, 0.0, 500.0, lo_open=True, unit="N")
 
 
 def along(normal: tuple[float, float, float], p: tuple[float, float, float]) -> float:

@@ -26,6 +26,7 @@ from enum import IntEnum
 
 from bridge.control.estimators import ForgettingRLS, SegmentStiffnessEstimator
 from bridge.control.force_control import AdaptiveForceController
+from bridge.control.limits import ForceCommandLimit, SafetyLimits, WorkspaceLimit
 from bridge.control.params import ControlParams, Scheme, along, with_normal
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
@@ -48,6 +49,12 @@ class SlaveController:
     state that `message` sends to the master."""
 
     def __init__(self, params: ControlParams, dt: float, boot: int = 0) -> None:
+        self.f_limit: ForceCommandLimit | None = None
+        """With `set_limits`: the force command the slave acts on is bounded in level and
+        rate, and restarts from the measured force (None: the paper's law unguarded, as the
+        simulator runs it by default)."""
+        self.workspace: WorkspaceLimit | None = None
+        """With `set_limits`: the position command is kept in a box and under a speed."""
         self.p = params
         self.boot = boot
         self.n = params.normal
@@ -88,6 +95,30 @@ class SlaveController:
             return
         self.master = msg
 
+    def set_limits(self, limits: SafetyLimits, p_s: Vec3) -> None:
+        """Guard this slave with receive-side limits (`bridge.control.limits`), starting
+        from the robot's measured position `p_s`."""
+        self.f_limit = limits.force_command_limit()
+        self.workspace = limits.workspace_limit()
+        self.workspace.reset(p_s)
+
+    def limit_counts(self) -> dict[str, dict[str, int]]:
+        out: dict[str, dict[str, int]] = {}
+        if self.f_limit is not None:
+            out["force"] = self.f_limit.counts()
+        if self.workspace is not None:
+            out["workspace"] = self.workspace.counts()
+        return out
+
+    def _start_force(self, x_s: float, f_e: float, f_md: float) -> None:
+        """Force control starts (or resumes) where the robot is; guarded, its command
+        starts from the measured force and rises at the limited rate."""
+        if self.f_limit is not None:
+            self.f_limit.reset(f_e)
+            self.fc.start(x_s, self.f_limit.f_cmd)
+        else:
+            self.fc.start(x_s, f_md)
+
     def step(self, t_ns: int, p_s: Vec3, f_e: float, msg: MasterToSlave | None) -> Vec3:
         """Inputs: time, robot position, measured normal force f_e, the latest master
         message (or None). Returns the position command for the robot."""
@@ -95,6 +126,10 @@ class SlaveController:
         if not 0.0 < dt <= MAX_DT_PERIODS * self.dt:
             # a late or repeated tick: one nominal period, so a stall is never integrated
             # into a single large step of the position command
+            if self.f_limit is not None and self.t_last_ns is not None and dt > 0.0:
+                self._resume = True  # this slave stalled: resume from the measured state
+                if self.workspace is not None:
+                    self.workspace.reset(p_s)
             dt = self.dt
         self.t_last_ns = t_ns
         self._receive(msg)
@@ -104,16 +139,19 @@ class SlaveController:
         if self._resume:
             self._resume = False
             if self.mode is SlaveMode.FORCE and master is not None:
-                self.fc.start(x_s, master.f_md)
+                self._start_force(x_s, f_e, master.f_md)
         if master is None:  # nothing commanded yet: stay where we are
             if self.p_cmd is None:
                 self.p_cmd = p_s
             return self.p_cmd
         if self.adaptive:
-            self.p_cmd = self._adaptive(t_ns, dt, p_s, x_s, f_e, master)
+            cmd = self._adaptive(t_ns, dt, p_s, x_s, f_e, master)
         else:
-            self.p_cmd = self._track(t_ns, x_s, f_e, master)
-        return self.p_cmd
+            cmd = self._track(t_ns, x_s, f_e, master)
+        if self.workspace is not None:
+            cmd = self.workspace.step(cmd, dt)
+        self.p_cmd = cmd
+        return cmd
 
     def _adaptive(
         self, t_ns: int, dt: float, p_s: Vec3, x_s: float, f_e: float, master: MasterToSlave
@@ -148,7 +186,7 @@ class SlaveController:
                 self._new_k(k)
             if master.rendering and master.f_md >= f_e:
                 self.mode = SlaveMode.FORCE
-                self.fc.start(x_s, master.f_md)
+                self._start_force(x_s, f_e, master.f_md)
             elif x_sd >= x_s + p.reach_tol:  # operator withdrew without pressing
                 self._leave_contact(SlaveMode.FREE)
                 return master.x_m
@@ -163,7 +201,8 @@ class SlaveController:
                 self._leave_contact(SlaveMode.HOLD_RELEASE)
                 self.x_hold = p_s
                 return p_s
-            x_n = self.fc.step(dt, master.f_md, f_e, x_s, self.x_contact)
+            f_sd = master.f_md if self.f_limit is None else self.f_limit.step(master.f_md, dt)
+            x_n = self.fc.step(dt, f_sd, f_e, x_s, self.x_contact)
             return with_normal(self.n, master.x_m, x_n)
         # HOLD_RELEASE
         if x_sd >= x_s - p.reach_tol:
@@ -209,6 +248,8 @@ class SlaveController:
         self.p_s, self.f_e = p_s, f_e
         self.t_last_ns = t_ns
         self._resume = True
+        if self.workspace is not None:
+            self.workspace.reset(p_s)
 
     def message(self, t_ns: int) -> SlaveToMaster:
         """The s2m message for the state after the last `step`."""

@@ -126,7 +126,7 @@ class MasterStation:
             self.jumps.append(((t_ns - t0) * 1e-9, c.jump))
         elif c.reset_jump is not None:
             self.resets.append(((t_ns - t0) * 1e-9, c.reset_jump))
-        self.sent = c.message(t_ns) if self.ticks % self.send_every == 0 else None
+        self.sent = c.message(t_ns, scale) if self.ticks % self.send_every == 0 else None
         # eq. (30) over the force the device rendered; the first period counts as nominal
         t_prev = self._t_prev_ns
         dt = self.dt if t_prev is None else (t_ns - t_prev) * 1e-9

@@ -14,11 +14,12 @@ import math
 from pathlib import Path
 from typing import Any
 
+from bridge.control.limits import SafetyLimits
 from bridge.control.params import ControlParams
 from bridge.control.station import MasterStation, MasterTick, SlaveStation, SlaveTick
 from bridge.logs.reader import iter_ticks, read_log
 from bridge.logs.session import WIRE_TOPICS
-from bridge.wire.messages import MasterToSlave, SlaveToMaster, WireMessage
+from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3, WireMessage
 
 MASTER_OUTPUTS = ("f_m", "f_md", "jump", "mode", "k_md", "x_ref", "E_m")
 SLAVE_OUTPUTS = ("x_sd", "mode", "k", "segment")
@@ -64,6 +65,17 @@ def _params(meta: dict[str, dict[str, str]], role: str) -> tuple[ControlParams, 
     return ControlParams(**p), float(m["dt"]), int(m["boot"]), int(m.get("send_every", 1))
 
 
+def _limits(meta: dict, role: str) -> tuple[SafetyLimits, Vec3 | None] | None:
+    """The receive-side limits a service ran with (metadata "limits.<role>"), if any."""
+    m = meta.get(f"limits.{role}")
+    if m is None:
+        return None
+    d = json.loads(m["limits"])
+    d["box_lo"], d["box_hi"] = tuple(d["box_lo"]), tuple(d["box_hi"])
+    p0 = json.loads(m["p0"])
+    return SafetyLimits(**d), (tuple(p0) if p0 is not None else None)
+
+
 def _diff(a: Any, b: Any) -> float:
     """a: a computed output, b: the value the log recorded (decoded msgpack)."""
     if isinstance(a, (tuple, list)):
@@ -100,12 +112,17 @@ def resim(path: str | Path) -> dict[str, Any]:
         missing = 0
         st: MasterStation | SlaveStation
         outputs: tuple[str, ...]
+        limits = _limits(meta, role)
         if role == "master":
             st = MasterStation(params, dt, boot=boot, send_every=send_every)
             outputs, wire = MASTER_OUTPUTS, "m2s bytes"
+            if limits is not None:
+                st.ctrl.set_limits(limits[0])
         else:
             st = SlaveStation(params, dt, boot=boot, send_every=send_every)
             outputs, wire = SLAVE_OUTPUTS, "s2m bytes"
+            if limits is not None and limits[1] is not None:
+                st.ctrl.set_limits(limits[0], limits[1])
         for tk in ticks:
             msg = None
             if tk["taken_seq"] >= 0:

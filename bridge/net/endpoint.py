@@ -61,6 +61,16 @@ class Endpoint:
         replies = self.session.liveliness().get(self.keys.alive(peer), timeout=0.5)
         return any(r.ok is not None for r in replies)
 
+    def refuse_if_running(self, role: str) -> None:
+        """A second process of this role for the same pair is refused at start: one line,
+        before it touches anything. (Its own liveliness token is one of the answers.)"""
+        replies = self.session.liveliness().get(self.keys.alive(role), timeout=0.5)
+        if sum(r.ok is not None for r in replies) > 1:
+            raise TransportError(
+                f"another {role} is already running on {self.keys.root}: refusing to start a "
+                f"second one (stop it, or use another --pair)"
+            )
+
     def wait_peer(self, peer: str, timeout_s: float, stop: threading.Event) -> None:
         t_end = time.monotonic() + timeout_s
         while not stop.is_set():

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
-import itertools
 import logging
 import threading
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
 import numpy as np
 import zenoh
 
+from bridge.net.pairing import QUIET_KINDS, PeerFilter
+from bridge.wire.auth import Authenticator
 from bridge.wire.clock import Clock, WallClock
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster, WireError, newer
+from bridge.wire.ring import IntRing
 
 log = logging.getLogger("ammt.transport")
 
@@ -22,8 +24,9 @@ STATS_WINDOW = 2000
 
 
 class Inbox(Generic[T]):
-    """The receive side of one key: decode and validate on Zenoh's thread, keep the newest
-    message for the control loop, count and log rejects (once per kind), record delays.
+    """The receive side of one key: check the MAC, decode and validate, accept only the
+    paired peer (on Zenoh's thread), keep the newest message for the control loop, count
+    and log rejects (once per kind), record delays.
 
     The callback only decodes and stores (a slow callback would stall every key of the
     session). Delay = arrival time - the sender's send time: valid when both clocks are the
@@ -31,51 +34,86 @@ class Inbox(Generic[T]):
     """
 
     def __init__(
-        self, cls: type[T], name: str, clock: Clock | None = None, keep: int = 200_000
+        self,
+        cls: type[T],
+        name: str,
+        clock: Clock | None = None,
+        keep: int = 200_000,
+        auth: Authenticator | None = None,
+        peer: PeerFilter | None = None,
     ) -> None:
         self.cls: type[T] = cls
         self.name = name
         self.clock = clock or WallClock()
+        self.auth = auth
+        """With a pair key: every message must carry a valid MAC (`bridge.wire.auth`)."""
+        self.peer = peer
+        """The paired incarnation and its sequence and age rules (`bridge.net.pairing`);
+        None: every valid message is accepted (tools, tests)."""
         self._lock = threading.Lock()
         self._latest: T | None = None
         self.received = 0
         self.rejected: Counter[str] = Counter()
         self.last_arrival_ns: int | None = None
-        self._delays: deque[int] = deque(maxlen=keep)
-        self._arrivals: deque[tuple[int, int]] = deque(maxlen=keep)
+        """Arrival time of the last *accepted* message: what the watchdogs watch."""
+        self._delays = IntRing(keep)
+        self._arrival_ns = IntRing(keep)
+        self._arrival_seq = IntRing(keep)
         self.listeners: list[Callable[[T, int], None]] = []
-        """Called with (message, arrival ns) for every valid message (on Zenoh's thread)."""
+        """Called with (message, arrival ns) for every accepted message (on Zenoh's
+        thread)."""
         self.taps: list[Callable[[bytes, int, T | None, str | None], None]] = []
-        """Called with (raw bytes, arrival ns, message or None, reject kind or None) for
-        every message received, valid or not (the recorder)."""
+        """Called with (bytes, arrival ns, message or None, reject kind or None) for every
+        message received, accepted or not (the recorder); the bytes without the MAC."""
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         now = self.clock.now_ns()
         data = sample.payload.to_bytes()
         try:
+            if self.auth is not None:
+                data = self.auth.verify(data)
             msg = self.cls.from_wire(data)
         except WireError as e:
             self._reject(e.kind, str(e))
             for tap in self.taps:
                 tap(data, now, None, e.kind)
             return
+        with self._lock:
+            kind = None
+            if self.peer is not None:
+                kind = self.peer.check(msg.boot, msg.seq, msg.t_send_ns, now)
+            if kind is None:
+                self._latest = newer(self._latest, msg)
+                self.received += 1
+                self.last_arrival_ns = now
+                self._delays.append(now - msg.t_send_ns)
+                self._arrival_ns.append(now)
+                self._arrival_seq.append(msg.seq)
+        if kind is not None:
+            self._reject(kind, f"{kind} message from incarnation {msg.boot:x}, seq {msg.seq}")
+            for tap in self.taps:
+                tap(data, now, None, kind)
+            return
         for tap in self.taps:
             tap(data, now, msg, None)
-        with self._lock:
-            self._latest = newer(self._latest, msg)
-            self.received += 1
-            self.last_arrival_ns = now
-            self._delays.append(now - msg.t_send_ns)
-            self._arrivals.append((now, msg.seq))
         for f in self.listeners:
             f(msg, now)
+
+    def pair(self, boot: int, next_seq: int) -> None:
+        """Accept incarnation `boot` from now on (its next sequence number `next_seq`);
+        drops a message of the previous peer still waiting to be taken."""
+        if self.peer is None:
+            raise RuntimeError("this inbox has no peer filter")
+        with self._lock:
+            self.peer.pair(boot, next_seq, self.clock.now_ns())
+            self._latest = None
 
     def _reject(self, kind: str, detail: str) -> None:
         with self._lock:
             self.rejected[kind] += 1
             first = self.rejected[kind] == 1
         if first:
-            log.warning(
+            (log.info if kind in QUIET_KINDS else log.warning)(
                 "%s: rejected a message (%s); further rejects of this kind are only counted",
                 self.name,
                 detail,
@@ -90,14 +128,12 @@ class Inbox(Generic[T]):
     def delays_ms(self, last: int | None = None) -> np.ndarray:
         """Measured delays (ms), all kept or the `last` ones."""
         with self._lock:
-            d = self._delays
-            n = len(d)
-            src = list(itertools.islice(d, n - last, n)) if last and last < n else list(d)
-        return np.array(src, dtype=float) * 1e-6
+            d = self._delays.last(last or None)
+        return d.astype(float) * 1e-6
 
     def arrivals(self) -> list[tuple[int, int]]:
         with self._lock:
-            return list(self._arrivals)
+            return list(zip(self._arrival_ns, self._arrival_seq, strict=True))
 
     def stats(self, window: int | None = STATS_WINDOW) -> dict:
         """Counters, and delay percentiles over the last `window` messages (None: all kept;
@@ -108,7 +144,10 @@ class Inbox(Generic[T]):
             return {
                 "received": self.received,
                 "rejected": dict(self.rejected),
-                "rejected_total": sum(self.rejected.values()),
+                "rejected_total": sum(n for k, n in self.rejected.items() if k not in QUIET_KINDS),
+                "dropped_around_pairing": sum(
+                    n for k, n in self.rejected.items() if k in QUIET_KINDS
+                ),
                 "delay_ms_p50": p50,
                 "delay_ms_p99": p99,
             }

@@ -19,16 +19,16 @@ import json
 import logging
 import re
 import threading
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import zenoh
 
 from bridge.wire.clock import Clock, WallClock
-from bridge.wire.link import LinkSettings, LinkShim
+from bridge.wire.link import ALLOWED, LinkSettings, LinkShim, show_value
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster
+from bridge.wire.ring import IntRing
 
 log = logging.getLogger("ammt.transport")
 T = TypeVar("T", MasterToSlave, SlaveToMaster, SlaveTelemetry)
@@ -100,6 +100,12 @@ def zenoh_config(tc: TransportConfig) -> zenoh.Config:
         c.insert_json5("listen/endpoints", json.dumps(list(tc.listen)))
     if tc.connect:
         c.insert_json5("connect/endpoints", json.dumps(list(tc.connect)))
+        # a restarted peer is reconnected within about 0.2 s (Zenoh's default backs off from
+        # 1 s to 4 s: a restarted slave got its first m2s 3.4 s after it was ready)
+        c.insert_json5(
+            "connect/retry",
+            json.dumps({"period_init_ms": 100, "period_max_ms": 200, "period_increase_factor": 2}),
+        )
     if tc.lease_ms:
         c.insert_json5("transport/link/tx/lease", str(tc.lease_ms))
     return c
@@ -129,7 +135,11 @@ def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
 class ShimPump:
     """Egress through a `LinkShim` on the wall clock: `submit` hands a payload to the shim,
     and a thread publishes each one when the shim releases it. With nothing to delay (the
-    message is due at once) it is published in the caller's thread, with no hand-over."""
+    message is due at once) it is published in the caller's thread, with no hand-over.
+
+    Nothing the shim computes may stop the egress: an exception from it (in `submit` or in
+    the thread) is logged once and counted (`shim_errors`), the settings go back to the last
+    ones that worked, and the thread carries on."""
 
     def __init__(
         self,
@@ -142,11 +152,13 @@ class ShimPump:
         self.put = put
         self.clock = clock or WallClock()
         self.shim: LinkShim[bytes] = LinkShim(settings, seed=seed)
+        self._good = self.shim.settings  # the last settings a send went through with
         self._cv = threading.Condition()
         self._stop = False
-        self.lateness_ns: deque[int] = deque(maxlen=200_000)
+        self.lateness_ns = IntRing(200_000)
         """How late each delayed message was published against its release time."""
         self.put_errors = 0
+        self.shim_errors = 0
         self._thread = threading.Thread(target=self._run, name=f"ammt-{name}", daemon=True)
         self._thread.start()
 
@@ -158,6 +170,15 @@ class ShimPump:
         with self._cv:
             self.shim.settings = s
             self._cv.notify()
+
+    def change_settings(self, **changes: Any) -> LinkSettings:
+        """Validate and apply some changes at once (`LinkSettings.replace`: ValueError on a
+        bad name or value, the settings unchanged); returns the new settings."""
+        with self._cv:
+            new = self.shim.settings.replace(**changes)
+            self.shim.settings = new
+            self._cv.notify()
+            return new
 
     def _passthrough(self) -> bool:
         # nothing to shape and nothing still in flight (which a message must not overtake);
@@ -172,6 +193,21 @@ class ShimPump:
             if self.put_errors == 1:
                 log.warning("publish failed: %s", e)
 
+    def _shim_failed(self, e: Exception, where: str) -> None:
+        """Called with the lock held."""
+        self.shim_errors += 1
+        if self.shim_errors == 1:
+            log.error(
+                "link shim failed in %s (%s: %s); back to the settings %s",
+                where,
+                type(e).__name__,
+                e,
+                self._good.as_dict(),
+                exc_info=e,
+            )
+        if self.shim.settings != self._good:
+            self.shim.settings = self._good
+
     def submit(self, payload: bytes) -> None:
         # Messages are taken off the shim and published under one lock, by whichever thread
         # finds them due, so they leave in release order. A put with congestion control DROP
@@ -182,35 +218,59 @@ class ShimPump:
                 self.shim.delivered += 1
                 self._publish(payload)
                 return
-            now = self.clock.now_ns()
-            first = self.shim.next_due_ns()
-            self.shim.send(now, payload, size=len(payload))
-            nxt = self.shim.next_due_ns()
-            if nxt is not None and nxt <= now:
-                for p in self.shim.pop_due(now):
-                    self._publish(p)
-            elif nxt is not None and (first is None or nxt < first):
-                self._cv.notify()
+            try:
+                now = self.clock.now_ns()
+                first = self.shim.next_due_ns()
+                try:
+                    self.shim.send(now, payload, size=len(payload))
+                except Exception as e:
+                    failed = self.shim.settings
+                    self._shim_failed(e, "send")
+                    if self.shim.settings == failed:
+                        return  # the message is lost, counted in shim_errors
+                    self.shim.send(now, payload, size=len(payload))  # once more, as before
+                self._good = self.shim.settings
+                nxt = self.shim.next_due_ns()
+                if nxt is not None and nxt <= now:
+                    for p in self.shim.pop_due(now):
+                        self._publish(p)
+                elif nxt is not None and (first is None or nxt < first):
+                    self._cv.notify()
+            except Exception as e:  # never let the link stop the caller's loop
+                self._shim_failed(e, "submit")
 
     def _run(self) -> None:
         with self._cv:
             while not self._stop:
-                nxt = self.shim.next_due_ns()
-                now = self.clock.now_ns()
-                if nxt is None:
-                    self._cv.wait(0.1)
-                    continue
-                if nxt > now:
-                    self._cv.wait((nxt - now) * 1e-9)
-                    continue
-                ready = self.shim.pop_due(now)
-                self.lateness_ns.append(now - nxt)
-                for p in ready:
-                    self._publish(p)
+                try:
+                    self._step()
+                except Exception as e:
+                    self._shim_failed(e, "the pump thread")
+                    self._cv.wait(0.01)  # no busy loop if it keeps failing
 
-    def counters(self) -> dict:
+    def _step(self) -> None:
+        """One turn of the thread: sleep towards the next release, or publish what is due.
+        Called with the lock held."""
+        nxt = self.shim.next_due_ns()
+        now = self.clock.now_ns()
+        if nxt is None:
+            self._cv.wait(0.1)
+            return
+        if nxt > now:
+            # capped: a release far away (a long delay) is re-checked now and then
+            self._cv.wait(min((nxt - now) * 1e-9, 1.0))
+            return
+        ready = self.shim.pop_due(now)
+        self.lateness_ns.append(now - nxt)
+        for p in ready:
+            self._publish(p)
+
+    def counters(self) -> dict[str, int]:
         with self._cv:
-            return self.shim.counters()
+            c = self.shim.counters()
+            c["shim_errors"] = self.shim_errors
+            c["put_errors"] = self.put_errors
+            return c
 
     def close(self) -> None:
         with self._cv:
@@ -219,10 +279,17 @@ class ShimPump:
         self._thread.join(timeout=1.0)
 
 
-def parse_link_query(parameters: str, payload: bytes | None) -> dict:
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def parse_link_query(parameters: str, payload: bytes | None) -> dict[str, Any]:
     """Changes for `LinkSettings.replace` from a query's parameters (`a=1;b=2`, `&` works
-    too) or JSON payload. Values are numbers except jitter_dist."""
-    changes: dict = {}
+    too) or JSON payload (the parameters win). Values are numbers except jitter_dist. Every
+    name and value is checked here (against `LinkSettings`): a bad one raises ValueError
+    with one line naming the key, the value and what is allowed."""
+    changes: dict[str, Any] = {}
     if payload:
         try:
             obj = json.loads(payload)
@@ -232,17 +299,25 @@ def parse_link_query(parameters: str, payload: bytes | None) -> dict:
             raise ValueError("link query payload must be a JSON object")
         changes.update(obj)
     for part in re.split(r"[;&]", parameters or ""):
-        if not part:
+        if not part.strip():
             continue
         k, _, v = part.partition("=")
+        k = k.strip()
         if k == "jitter_dist":
-            changes[k] = v
+            changes[k] = v.strip()
             continue
+        if k not in ALLOWED:
+            LinkSettings().replace(**{k: v})  # raises: unknown setting, and what is allowed
         try:
             changes[k] = float(v)
         except ValueError:
-            raise ValueError(f"link setting {k}={v!r} is not a number") from None
-    return changes
+            raise ValueError(
+                f"{k} = {show_value(v)} is not a number; must be {ALLOWED[k]}"
+            ) from None
+    base = LinkSettings()
+    # one key at a time, so the error names it; the values come back as LinkSettings keeps
+    # them (a whole-number queue_limit as an int)
+    return {k: getattr(base.replace(**{k: v}), k) for k, v in changes.items()}
 
 
 @dataclass
@@ -269,15 +344,29 @@ class RoleEndpoints:
             log.warning("status query failed: %s", e)
 
     def _on_link(self, query: zenoh.Query) -> None:
+        # A bad query gets an error reply, {"error": "<one line>"}, and changes nothing;
+        # nothing raised here reaches the service.
         try:
-            payload = query.payload.to_bytes() if query.payload is not None else None
-            changes = parse_link_query(str(query.parameters), payload)
-            if changes:
-                new = self.pump.settings.replace(**changes)
-                self.pump.set_settings(new)
-                log.info("link settings changed: %s", changes)
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else None
+                changes = parse_link_query(str(query.parameters), payload)
+                if changes:
+                    old = self.pump.settings
+                    new = self.pump.change_settings(**changes)
+                    if new != old:
+                        log.info("link settings changed: %s", changes)
+            except (ValueError, TypeError) as e:
+                log.info("link query refused: %s", _one_line(e))
+                self._reply_err(query, _one_line(e))
+                return
             query.reply(query.key_expr, json.dumps(self.pump.settings.as_dict()))
-        except (ValueError, TypeError) as e:
-            query.reply_err(json.dumps({"error": str(e)}))
         except Exception as e:
-            log.warning("link query failed: %s", e)
+            log.warning("link query failed: %s", _one_line(e))
+            self._reply_err(query, f"link query failed: {_one_line(e)}")
+
+    @staticmethod
+    def _reply_err(query: zenoh.Query, message: str) -> None:
+        try:
+            query.reply_err(json.dumps({"error": message}))
+        except Exception as e:  # the querier gone, the session closing
+            log.warning("link query error reply failed: %s", _one_line(e))

@@ -16,6 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from bridge.net.endpoint import Endpoint
+from bridge.net.pairing import MESSAGE_RATE_CAP_HZ, PeerFilter
+from bridge.wire.auth import Authenticator, PairKeyError, load_key
+from bridge.wire.config import ConfigError
 
 
 def setup_logging(role: str, verbose: bool = False) -> logging.Logger:
@@ -122,8 +125,19 @@ class ServiceBase:
         self.ctrl = self.station.ctrl
         self.send_every = send_every
         self.wd = cfg.watchdog.make()
-        self.inbox: Inbox[Any] = Inbox(rx_cls, self.rx_topic.split("/")[1])
-        self.rows: list[tuple] = []
+        pair = cfg.transport.pair
+        key = self.key = self._load_key(cfg)
+        rx_dir, tx_dir = self.rx_topic.split("/")[1], self.tx_topic.split("/")[1]
+        self.tx_auth = Authenticator(key, pair, tx_dir) if key else None
+        from bridge.logs.session import jsonable
+        from bridge.net.pairing import status_digest
+
+        self.params_digest = status_digest(jsonable(cfg.control))
+        """What both sides' control parameters must agree on (checked by the handshake)."""
+        self.peer = PeerFilter(MESSAGE_RATE_CAP_HZ[rx_cls], int(cfg.pairing.max_age_ms * 1e6))
+        self.inbox: Inbox[Any] = Inbox(
+            rx_cls, rx_dir, auth=Authenticator(key, pair, rx_dir) if key else None, peer=self.peer
+        )
         self.sent = 0
         self.state = "starting"
         self.endpoint: Endpoint | None = None
@@ -159,6 +173,39 @@ class ServiceBase:
     def _run(self, stop) -> dict:
         raise NotImplementedError
 
+    @staticmethod
+    def _load_key(cfg: Any) -> bytes | None:
+        if not cfg.pairing.key_file:
+            return None
+        try:
+            return load_key(cfg.pairing.key_file)
+        except PairKeyError as e:
+            raise ConfigError(str(e)) from None
+
+    def auth(self, direction: str) -> Authenticator | None:
+        """The authenticator of `direction` with this pair's key (None without a key)."""
+        return Authenticator(self.key, self.cfg.transport.pair, direction) if self.key else None
+
+    def log_limits(self, limits: Any, p0: Any) -> None:
+        """The receive-side limits in force (and the slave's start position, the box's
+        centre) into the log's metadata: re-simulation applies the same."""
+        if self.rec is not None:
+            import dataclasses
+
+            self.rec.metadata(
+                f"limits.{self.role}",
+                {
+                    "limits": json.dumps(dataclasses.asdict(limits)),
+                    "p0": json.dumps(list(p0) if p0 is not None else None),
+                },
+            )
+
+    def pairing_status(self) -> dict:
+        return {
+            "peer": None if self.peer.peer_boot is None else f"{self.peer.peer_boot:x}",
+            "authenticated": self.key is not None,
+        }
+
     def publish(self, ep: Endpoint, now: int, tick: Any) -> None:
         """After a station's tick: send its message (if the schedule had one) through the
         egress shim, and log the message and the tick record."""
@@ -166,7 +213,7 @@ class ServiceBase:
         slog = self.slog
         if out is not None:
             payload = out.to_wire()
-            ep.pump.submit(payload)
+            ep.pump.submit(payload if self.tx_auth is None else self.tx_auth.sign(payload))
             self.sent += 1
             if slog is not None:
                 slog.tx(self.tx_topic, now, payload, out.seq)
@@ -188,6 +235,8 @@ class ServiceBase:
             "sent": self.sent,
             self.inbox.name: self.inbox.stats(**w),
             "stale": self.ctrl.rejected_stale,
+            "pairing": self.pairing_status(),
+            "limits": self.ctrl.limit_counts(),
             "watchdog": {
                 "tripped": self.wd.tripped,
                 "events": self.wd.events,

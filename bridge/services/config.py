@@ -12,14 +12,42 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from bridge.control.limits import SafetyLimits
 from bridge.control.params import ControlParams
+from bridge.control.tasks import TASKS
 from bridge.control.watchdog import ArrivalWatchdog
 from bridge.net.transport import TransportConfig
-from bridge.wire.config import ConfigError, build, load_toml
+from bridge.wire.config import ConfigError, build, check_number, load_toml, show
 from bridge.wire.link import LinkSettings
 from devices.interfaces import DriverConfig
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+MAX_LOOP_RATE_HZ = 4000.0
+"""The fastest master or slave loop (and so the fastest rate of anything sent per tick)."""
+MIN_RATE_HZ = 1.0
+"""The slowest loop, message, record or telemetry rate."""
+MAX_DURATION_S = 1e6
+"""The longest `duration_s` (11.6 days); 0 is "until stopped"."""
+MAX_WAIT_PEER_S = 3600.0
+MAX_SPIN_US = 1e6
+MAX_WATCHDOG_MS = 60_000.0
+MIN_WATCHDOG_MS = 1e-3
+"""Watchdog times are whole nanoseconds: below 1 us a time would round to nothing."""
+MAX_SEED = 2**63
+"""Seeds are in [0, 2**63): numpy's SeedSequence refuses negative ones."""
+
+
+def _check_rate(
+    name: str, value: float, hi: float = MAX_LOOP_RATE_HZ, hi_name: str | None = None
+) -> None:
+    check_number(name, value, MIN_RATE_HZ, hi, unit="Hz", hi_name=hi_name)
+
+
+def _check_loop(rate_hz: float, duration_s: float, spin_us: float) -> None:
+    _check_rate("rate_hz", rate_hz)
+    check_number("duration_s", duration_s, 0.0, MAX_DURATION_S, unit="s (0: until stopped)")
+    check_number("spin_us", spin_us, 0.0, MAX_SPIN_US, unit="us")
 
 
 @dataclass
@@ -34,8 +62,7 @@ class WatchdogConfig:
 
     def __post_init__(self) -> None:
         for k in ("timeout_ms", "ramp_ms", "resume_ms"):
-            if not getattr(self, k) > 0:
-                raise ValueError(f"{k} must be > 0")
+            check_number(k, getattr(self, k), MIN_WATCHDOG_MS, MAX_WATCHDOG_MS, unit="ms")
 
     def make(self) -> ArrivalWatchdog:
         return ArrivalWatchdog(
@@ -57,16 +84,17 @@ class MasterLoopConfig:
     """The loop sleeps until this long before each period, then spins to the deadline:
     Linux's sleep overshoots by 50-300 us, and the haptic loop's timing is worth the CPU
     (40 % of a core at 1 kHz). The spin is capped at half the period."""
+    stop_when_done: bool = True
+    """Stop half a second after the simulated operator finished its task (false: keep
+    running until duration_s or a signal, as a soak test does)."""
 
     def __post_init__(self) -> None:
-        if not 0 <= self.spin_us:
-            raise ValueError(f"spin_us must be >= 0, got {self.spin_us}")
-        if not 0 < self.rate_hz <= 4000:
-            raise ValueError(f"rate_hz must be in (0, 4000], got {self.rate_hz}")
-        if not 0 < self.m2s_rate_hz <= self.rate_hz:
-            raise ValueError("m2s_rate_hz must be in (0, rate_hz]")
-        if self.duration_s < 0 or self.wait_peer_s < 0:
-            raise ValueError("duration_s and wait_peer_s must be >= 0")
+        _check_loop(self.rate_hz, self.duration_s, self.spin_us)
+        # the master sends at most once per tick: a faster m2s rate is a config mistake
+        _check_rate("m2s_rate_hz", self.m2s_rate_hz, self.rate_hz, hi_name="rate_hz")
+        # a record rate above the loop rate records every tick (no more rows than ticks)
+        _check_rate("record_rate_hz", self.record_rate_hz)
+        check_number("wait_peer_s", self.wait_peer_s, 0.0, MAX_WAIT_PEER_S, unit="s")
 
 
 @dataclass
@@ -80,12 +108,87 @@ class SlaveLoopConfig:
     """As the master's; the robot's controller interpolates, so less precision is needed."""
 
     def __post_init__(self) -> None:
-        if not 0 <= self.spin_us:
-            raise ValueError(f"spin_us must be >= 0, got {self.spin_us}")
-        if not 0 < self.rate_hz <= 4000:
-            raise ValueError(f"rate_hz must be in (0, 4000], got {self.rate_hz}")
-        if not self.telemetry_hz > 0 or self.duration_s < 0:
-            raise ValueError("telemetry_hz must be > 0 and duration_s >= 0")
+        _check_loop(self.rate_hz, self.duration_s, self.spin_us)
+        # telemetry above the loop rate is sent every tick
+        _check_rate("telemetry_hz", self.telemetry_hz)
+
+
+@dataclass
+class PairingConfig:
+    """Who may command: the pair key and how old a message may be (`bridge.net.pairing`)."""
+
+    key_file: str = ""
+    """The pair key (64 hex digits; `ammt key -o FILE` makes one), the same file on both
+    sides. Set: every message carries a MAC and one without a valid MAC is dropped. Empty:
+    no MAC (the pairing and sequence rules still apply); real drivers then need
+    --insecure."""
+    max_age_ms: float = 250.0
+    """A message that took this much longer than the pair's fastest is treated as silence
+    (a queue seconds deep is an outage); 250 ms rides out the shim's jitter and a
+    descheduled process."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.key_file, str):
+            raise ValueError("key_file must be a path (a string)")
+        if not 1.0 <= self.max_age_ms <= 60_000.0:
+            raise ValueError(f"max_age_ms must be in [1, 60000], got {self.max_age_ms}")
+
+
+@dataclass
+class LimitsConfig:
+    """Receive-side limits (`bridge.control.limits`; defaults and their reasons there): the
+    slave bounds the force it acts on and where and how fast it moves, the master bounds the
+    stiffness it renders and how fast the rendered force changes. Always on."""
+
+    force_margin_N: float = 3.0
+    """Slave: the force command limit is the task's target plus this."""
+    force_rate_N_per_s: float = 30.0
+    """Slave: the force command rises at most this fast (it releases at once)."""
+    lateral_m: float = 0.3
+    """Slave: the workspace box reaches this far across the normal from the start position."""
+    below_m: float = 0.1
+    """Slave: ... this far into the object (against the normal) from the start position."""
+    above_m: float = 0.3
+    """Slave: ... and this far above it."""
+    v_max_m_per_s: float = 0.25
+    """Slave: the position command moves at most this fast."""
+    model_rate_N_per_s: float = 400.0
+    """Master: the rendered force changes at most this fast."""
+
+    def __post_init__(self) -> None:
+        for k in (
+            "force_margin_N",
+            "force_rate_N_per_s",
+            "lateral_m",
+            "below_m",
+            "above_m",
+            "v_max_m_per_s",
+            "model_rate_N_per_s",
+        ):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1e6:
+                raise ValueError(f"{k} must be a finite number > 0, got {v!r}")
+        if self.v_max_m_per_s > 10.0 or max(self.lateral_m, self.below_m, self.above_m) > 2.0:
+            raise ValueError("v_max_m_per_s must be <= 10 and the box sides <= 2 m")
+
+    def make(
+        self,
+        f_target: float,
+        centre: tuple[float, float, float],
+        normal: tuple[float, float, float],
+    ) -> SafetyLimits:
+        return SafetyLimits.from_task(
+            f_target,
+            centre,
+            normal,
+            margin_N=self.force_margin_N,
+            lateral=self.lateral_m,
+            below=self.below_m,
+            above=self.above_m,
+            force_rate_N_per_s=self.force_rate_N_per_s,
+            v_max=self.v_max_m_per_s,
+            model_rate_N_per_s=self.model_rate_N_per_s,
+        )
 
 
 @dataclass
@@ -95,6 +198,13 @@ class SimWorldConfig:
     task: str = "press"
     env: str = "quadratic"
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"task = {show(self.task)}; allowed: {', '.join(TASKS)}")
+        if not isinstance(self.env, str):
+            raise ValueError(f"env = {show(self.env)}: must be a string")
+        check_number("seed", self.seed, 0, MAX_SEED, hi_open=True, integer=True)
 
 
 @dataclass
@@ -107,6 +217,8 @@ class MasterServiceConfig:
     link: LinkSettings = field(default_factory=LinkSettings)
     control: ControlParams = field(default_factory=ControlParams)
     device: DriverConfig = field(default_factory=DriverConfig)
+    pairing: PairingConfig = field(default_factory=PairingConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
     sim: SimWorldConfig = field(default_factory=SimWorldConfig)
     subject: dict[str, Any] = field(default_factory=dict)
 
@@ -122,12 +234,37 @@ class SlaveServiceConfig:
     control: ControlParams = field(default_factory=ControlParams)
     robot: DriverConfig = field(default_factory=DriverConfig)
     sensor: DriverConfig = field(default_factory=DriverConfig)
+    pairing: PairingConfig = field(default_factory=PairingConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
     sim: SimWorldConfig = field(default_factory=SimWorldConfig)
     standins: dict[str, Any] = field(default_factory=dict)
     """Protocol stand-ins for real drivers (`ammt standins`, started by `ammt demo`)."""
 
 
 STANDIN_KEYS = {"fri", "netft", "send_period_ms", "noise_std"}
+STANDIN_SEND_PERIODS_MS = (1, 2, 5, 10)
+"""The send periods an FRI controller offers (the stand-in's too)."""
+
+
+def _check_standins(table: dict[str, Any], where: str) -> None:
+    """`[standins]` values: fri and netft true/false, send_period_ms one of the FRI periods,
+    noise_std a force (N)."""
+    for key in ("fri", "netft"):
+        if key in table and not isinstance(table[key], bool):
+            raise ConfigError(f"{where}: {key} = {show(table[key])}: must be true or false")
+    if "send_period_ms" in table:
+        v = table["send_period_ms"]
+        if isinstance(v, bool) or v not in STANDIN_SEND_PERIODS_MS:
+            raise ConfigError(
+                f"{where}: send_period_ms = {show(v)}; allowed: "
+                + ", ".join(map(str, STANDIN_SEND_PERIODS_MS))
+            )
+    if "noise_std" in table:
+        try:
+            check_number("noise_std", table["noise_std"], 0.0, 100.0, unit="N")
+        except ValueError as e:
+            raise ConfigError(f"{where}: {e}", detail=str(e)) from None
+
 
 TABLES = {
     "master": MasterLoopConfig,
@@ -137,6 +274,8 @@ TABLES = {
     "link": LinkSettings,
     "control": ControlParams,
     "sim": SimWorldConfig,
+    "pairing": PairingConfig,
+    "limits": LimitsConfig,
 }
 
 
@@ -177,7 +316,10 @@ def load_service_config(
     defaults = kind()
     values: dict[str, Any] = {}
     for name in allowed:
-        table = dict(doc.get(name, {}))
+        raw = doc.get(name, {})
+        if not isinstance(raw, dict):
+            raise ConfigError(f"{where}: {name} = {show(raw)}: must be a table")
+        table = dict(raw)
         table.update((overrides or {}).get(name, {}))
         if name == "subject":
             if table and check_subject is not None:
@@ -191,6 +333,7 @@ def load_service_config(
                     f"{where} [standins]: unknown key(s) {', '.join(sorted(bad))}; "
                     f"allowed: {', '.join(sorted(STANDIN_KEYS))}"
                 )
+            _check_standins(table, f"{where} [standins]")
             values[name] = table
             continue
         if not table:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-import itertools
 import time
-from collections import deque
-from collections.abc import Iterable
 
 import numpy as np
+
+from bridge.wire.ring import IntRing
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 class PeriodicLoop:
@@ -16,12 +19,17 @@ class PeriodicLoop:
     period behind skips the missed periods (counted in `overruns`) instead of racing."""
 
     def __init__(self, rate_hz: float, spin_us: float = 200.0, keep: int = 400_000) -> None:
-        if not rate_hz > 0:
-            raise ValueError(f"loop rate must be > 0 Hz, got {rate_hz}")
+        # the period is a whole number of nanoseconds: from 1 us to 1000 s
+        if not (_is_number(rate_hz) and 1e-3 <= rate_hz <= 1e6):
+            raise ValueError(f"loop rate must be a number in [0.001, 1e6] Hz, got {rate_hz!r}")
+        if not (_is_number(spin_us) and 0 <= spin_us <= 1e9):
+            raise ValueError(f"loop spin_us must be a number in [0, 1e9] us, got {spin_us!r}")
+        if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+            raise ValueError(f"loop keep must be an integer >= 1, got {keep!r}")
         self.period_ns = int(round(1e9 / rate_hz))
         self.spin_ns = min(int(spin_us * 1e3), self.period_ns // 2)
         self.next_ns: int | None = None
-        self.lateness_ns: deque[int] = deque(maxlen=keep)
+        self.lateness_ns = IntRing(keep)
         self.ticks = 0
         self.overruns = 0
         self.t0_ns: int | None = None
@@ -48,11 +56,7 @@ class PeriodicLoop:
     def stats(self, window: int | None = 5000) -> dict[str, float]:
         """Rate and overruns over the run; lateness percentiles over the last `window`
         ticks (None: every tick kept, for the end-of-run summary)."""
-        kept = self.lateness_ns
-        src: Iterable[int] = kept
-        if window and window < len(kept):
-            src = itertools.islice(kept, len(kept) - window, len(kept))
-        lat = np.fromiter(src, dtype=float) / 1e3
+        lat = self.lateness_ns.last(window or None).astype(float) / 1e3
         now = time.monotonic_ns()
         elapsed = (now - self.t0_ns) * 1e-9 if self.t0_ns else 0.0
         out = {

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -19,9 +20,11 @@ from bridge.control.params import along
 from bridge.control.station import MasterStation
 from bridge.control.tasks import NO_PHASE, TASKS, ForceDisplay, TaskProgress
 from bridge.net.endpoint import Endpoint
+from bridge.net.pairing import PairingError, PairRequest, request_pairing, wait_paired
 from bridge.net.transport import TransportError
 from bridge.services.common import ServiceBase
 from bridge.services.config import MasterServiceConfig
+from bridge.services.spool import RowSpool
 from bridge.wire.messages import SlaveToMaster
 from bridge.wire.units import F_TARGET
 from devices.interfaces import HapticDevice
@@ -62,6 +65,7 @@ class MasterService(ServiceBase):
         """`make_device` builds the (unopened) haptic device; the app's registry knows which
         (`bridge.app.registry.make_haptic`)."""
         self.make_device = make_device
+        self._done = threading.Event()
         super().__init__(
             cfg,
             out,
@@ -72,12 +76,16 @@ class MasterService(ServiceBase):
             spin_us=cfg.master.spin_us,
             send_every=max(1, int(round(cfg.master.rate_hz / cfg.master.m2s_rate_hz))),
         )
-        self.s2m_log: list[tuple[int, int, float, float, int]] = []
+        self.rows = RowSpool(len(COLUMNS))
+        self.s2m_log = RowSpool(5)
+        """(t_send, t_arrival, f_e, x_s, slave mode) of every accepted s2m message."""
         self.inbox.listeners.append(self._record_s2m)
         self.t0_ns: int | None = None
         self.task_done = False
         """The simulated operator finished its task (a real device: unknown, False)."""
         self.f_target = TASKS[cfg.sim.task]().f_target if cfg.sim.task in TASKS else F_TARGET
+        self.limits = cfg.limits.make(self.f_target, (0.0, 0.0, 0.0), cfg.control.normal)
+        self.ctrl.set_limits(self.limits)
 
     def _record_s2m(self, msg: SlaveToMaster, t_arrival: int) -> None:
         self.s2m_log.append(
@@ -123,25 +131,73 @@ class MasterService(ServiceBase):
             ):
                 self.endpoint = ep
                 try:
+                    ep.refuse_if_running("master")
                     ep.subscribe(ep.keys.s2m, self.inbox.on_sample)
                     log.info("waiting for the slave on %s", ep.keys.alive("slave"))
                     ep.wait_peer("slave", cfg.master.wait_peer_s, stop)
-                    peer = ep.query_status("slave")
-                    if peer and peer.get("scheme") != cfg.control.scheme.value:
+                    if not self._pair(ep, cfg.master.wait_peer_s, stop):
+                        if stop.is_set():
+                            return self.finish()
                         raise TransportError(
-                            f"scheme mismatch: master runs {cfg.control.scheme.value}, slave "
-                            f"runs {peer.get('scheme')}"
+                            f"the slave on {ep.keys.root} did not answer the pairing request "
+                            f"within {cfg.master.wait_peer_s:g} s"
                         )
+                    pairer = threading.Thread(
+                        target=self._repair, args=(ep, stop), name="master-pairing", daemon=True
+                    )
+                    pairer.start()
                     device.enable_force(True)
                     try:
                         self._loop(device, ep, stop)
                     finally:
                         device.enable_force(False)
+                        self._done.set()
+                        pairer.join(timeout=2.0)
                 finally:
                     self.endpoint = None
         finally:
             self.state = "stopped"
         return self.finish()
+
+    def _pair(self, ep: Endpoint, timeout_s: float, stop: threading.Event) -> bool:
+        """Handshake with the slave (`bridge.net.pairing`); True once paired. A refusal (a
+        slave paired with another live master, another scheme) ends the run with its
+        reason."""
+        cfg = self.cfg
+        req = PairRequest(
+            self.boot, cfg.control.scheme.value, self.params_digest, self.ctrl.seq + 1
+        )
+        try:
+            reply = wait_paired(
+                lambda: request_pairing(
+                    ep.session,
+                    ep.keys.root,
+                    req,
+                    self.auth("pair-request"),
+                    self.auth("pair-reply"),
+                ),
+                timeout_s,
+                stop,
+            )
+        except PairingError as e:
+            raise TransportError(f"the slave on {ep.keys.root} refused to pair: {e}") from None
+        if reply is None:
+            return False
+        self.inbox.pair(reply.slave_boot, reply.next_seq)
+        log.info("paired with slave %x", reply.slave_boot)
+        return True
+
+    def _repair(self, ep: Endpoint, stop: threading.Event) -> None:
+        """While the run lasts: when the slave falls silent (a stall, a restart: a new
+        incarnation), ask it to pair again, every 100 ms, until it answers."""
+        while not (stop.is_set() or self._done.is_set()):
+            if self.wd.tripped:
+                try:
+                    self._pair(ep, 0.0, self._done)
+                except TransportError as e:
+                    log.warning("%s", e)
+                    time.sleep(1.0)
+            time.sleep(0.1)
 
     def _loop(self, device: HapticDevice, ep: Endpoint, stop: threading.Event) -> None:
         cfg = self.cfg
@@ -158,6 +214,7 @@ class MasterService(ServiceBase):
         slave_mode = 0
         i = 0
         t_done = None
+        self.log_limits(self.limits, None)
         self.state = "running"
         log.info(
             "running %s at %g Hz, link %s",
@@ -223,7 +280,7 @@ class MasterService(ServiceBase):
             if progress is not None and progress.done:
                 self.task_done = True
                 t_done = t_done or now
-                if now - t_done > 500_000_000:
+                if cfg.master.stop_when_done and now - t_done > 500_000_000:
                     log.info("the simulated operator is done")
                     break
 
@@ -231,7 +288,7 @@ class MasterService(ServiceBase):
         """Metrics and counters of the run; writes series.csv and summary.json to `out`."""
         summary = self.status(full=True)
         summary.pop("mode", None)
-        rows = np.array(self.rows, dtype=float).reshape(-1, len(COLUMNS))
+        rows = self.rows.array()
         if len(rows) < 2:
             return self.write_outputs(summary, COLUMNS, [])
         t_ns = rows[:, 0]
@@ -239,8 +296,8 @@ class MasterService(ServiceBase):
         series["t_s"] = (t_ns - t_ns[0]) * 1e-9
         # f_e at the slave at the master's sample times, aligned by the send time (the
         # same machine's monotonic clock), so e_em compares the same instants (eq. 37)
-        if self.s2m_log:
-            s2m = np.array(self.s2m_log, dtype=float)
+        if len(self.s2m_log):
+            s2m = self.s2m_log.array()
             order = np.argsort(s2m[:, 0])
             series["f_e"] = np.interp(t_ns, s2m[order, 0], s2m[order, 2])
             series["x_s"] = np.interp(t_ns, s2m[order, 0], s2m[order, 3])

@@ -15,11 +15,15 @@ from pathlib import Path
 
 from bridge.control.params import along
 from bridge.control.station import SlaveStation
+from bridge.control.tasks import TASKS
 from bridge.net.endpoint import Endpoint
+from bridge.net.pairing import PairingServer
 from bridge.net.transport import control_publisher
 from bridge.services.common import ServiceBase
 from bridge.services.config import SlaveServiceConfig
+from bridge.services.spool import RowSpool
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
+from bridge.wire.units import F_TARGET
 from devices.interfaces import ForceSensor, Robot
 
 log = logging.getLogger("ammt.slave")
@@ -43,6 +47,10 @@ class SlaveService(ServiceBase):
         """`make_devices` builds the (unopened) robot and the force sensor on it; the app's
         registry knows which (`bridge.app.registry.make_robot_and_sensor`)."""
         self.make_devices = make_devices
+        self.pairing: PairingServer | None = None
+        self.rows = RowSpool(len(COLUMNS))
+        self.t0_ns: int | None = None
+        self.f_target = TASKS[cfg.sim.task]().f_target if cfg.sim.task in TASKS else F_TARGET
         super().__init__(
             cfg,
             out,
@@ -65,6 +73,8 @@ class SlaveService(ServiceBase):
                 "episode": c.episode,
                 "holding": self.station.holding,
                 "telemetry_sent": self.telemetry_sent,
+                "t0_ns": self.t0_ns,
+                "pair_refused": dict(self.pairing.refused) if self.pairing else {},
             }
         )
         return out
@@ -82,7 +92,20 @@ class SlaveService(ServiceBase):
                 seed=cfg.sim.seed + 1,
             ) as ep:
                 self.endpoint = ep
+                ep.refuse_if_running("slave")
                 tele = control_publisher(ep.session, ep.keys.telemetry)
+                self.pairing = PairingServer(
+                    ep.session,
+                    ep.keys.root,
+                    self.boot,
+                    cfg.control.scheme.value,
+                    self.params_digest,
+                    peer_alive=lambda: not self.wd.tripped,
+                    on_paired=self.inbox.pair,
+                    next_seq=lambda: self.ctrl.seq + 1,
+                    auth_request=self.auth("pair-request"),
+                    auth_reply=self.auth("pair-reply"),
+                )
                 try:
                     ep.subscribe(ep.keys.m2s, self.inbox.on_sample)
                     with robot, sensor:
@@ -91,6 +114,7 @@ class SlaveService(ServiceBase):
                         finally:
                             robot.hold()
                 finally:
+                    self.pairing.undeclare()
                     tele.undeclare()
                     self.endpoint = None
         finally:
@@ -104,6 +128,7 @@ class SlaveService(ServiceBase):
         st, wd, inbox, loop = self.station, self.wd, self.inbox, self.loop
         n = cfg.control.normal
         tele_every = max(1, int(round(cfg.slave.rate_hz / cfg.slave.telemetry_hz)))
+        tele_auth = self.auth("telemetry")
         dur_ns = int(cfg.slave.duration_s * 1e9)
         slog = self.slog
         if slog is not None:
@@ -121,9 +146,14 @@ class SlaveService(ServiceBase):
         while not stop.is_set():
             now = loop.wait()
             if t0 is None:
-                t0 = now
+                t0 = self.t0_ns = now
             robot.poll(now)
             sensor.poll(now)
+            if i == 0:  # the workspace box is around where the robot starts
+                p0 = robot.position()
+                limits = cfg.limits.make(self.f_target, p0, n)
+                self.ctrl.set_limits(limits, p0)
+                self.log_limits(limits, p0)
             msg = inbox.take()
             wd.step(now, inbox.last_arrival_ns)
             was_holding = st.holding
@@ -155,7 +185,7 @@ class SlaveService(ServiceBase):
                     self.boot,
                 )
                 payload = t_msg.to_wire()
-                tele.put(payload)
+                tele.put(payload if tele_auth is None else tele_auth.sign(payload))
                 self.telemetry_sent += 1
                 if slog is not None:
                     slog.tx("/s2m/telemetry", now, payload, t_msg.seq)
@@ -176,4 +206,4 @@ class SlaveService(ServiceBase):
                 break
 
     def finish(self) -> dict:
-        return self.write_outputs(self.status(full=True), COLUMNS, self.rows)
+        return self.write_outputs(self.status(full=True), COLUMNS, self.rows.array())

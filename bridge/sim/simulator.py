@@ -78,18 +78,34 @@ class SimConfig:
     """None: `make_environment(env)`; pass your own object to replace it."""
 
     def __post_init__(self) -> None:
+        from bridge.wire.config import check_number
+        from sim_backends.environments import ENVIRONMENTS
+
         self.scheme = Scheme(self.scheme)
         if self.task not in TASKS:
             raise ValueError(f"unknown task {self.task!r}; choose one of {', '.join(TASKS)}")
-        if not self.delay_ms >= 0:
-            raise ValueError(f"delay_ms must be >= 0, got {self.delay_ms}")
+        if self.environment is None and self.env not in ENVIRONMENTS:
+            raise ValueError(f"unknown env {self.env!r}; choose one of {', '.join(ENVIRONMENTS)}")
+        check_number("delay_ms", self.delay_ms, 0.0, 10_000.0, unit="ms")
         if self.duration_s is None:
             self.duration_s = 18.0 if self.task == "slide" else 14.0
-        if not self.duration_s > 0:
-            raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
-        for name in ("master_rate_hz", "slave_rate_hz", "m2s_rate_hz", "record_rate_hz"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0")
+        check_number("duration_s", self.duration_s, 0.0, 1e5, lo_open=True, unit="s")
+        check_number("seed", self.seed, 0, 2**63, hi_open=True, integer=True)
+        # the rates' ticks are whole nanoseconds; the master sends at most once per tick
+        check_number("master_rate_hz", self.master_rate_hz, 1.0, 1e5, unit="Hz")
+        check_number("slave_rate_hz", self.slave_rate_hz, 1.0, 1e5, unit="Hz")
+        check_number(
+            "m2s_rate_hz",
+            self.m2s_rate_hz,
+            1.0,
+            self.master_rate_hz,
+            unit="Hz",
+            hi_name="master_rate_hz",
+        )
+        # a record rate above the master's records every master tick
+        check_number("record_rate_hz", self.record_rate_hz, 1.0, 1e5, unit="Hz")
+        if self.link is not None and not isinstance(self.link, LinkSettings):
+            raise ValueError(f"link must be LinkSettings or None, got {self.link!r}")
 
 
 @dataclass

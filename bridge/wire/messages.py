@@ -23,11 +23,44 @@ Vec3 = tuple[float, float, float]
 
 SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 512
-POS_MAX = 10.0  # m: no workspace is larger
-VEL_MAX = 100.0  # m/s
-FORCE_MAX = 1e4  # N
-STIFFNESS_MAX = 1e7  # N/m
+
+# Field ranges: physical bounds that no real session of this system exceeds but that exclude
+# nonsense. A value outside is rejected ("range") with the whole message, so each bound is set
+# well above the largest legitimate value. Largest values in the 192 goldens simulations (every
+# scheme x task x environment x delay x seed, the stiffest environment and its transients
+# included): |x_m|, |x_s| 0.096 m; |v_m| 1.25 m/s; f_md 20 N (the master's cap f_max); f_e
+# 24.5 N (direct reflection, 50 ms, Hunt-Crossley); k 2.4e3 N/m; segment 1385; episode 38.
+# These bounds are sanity checks, not the safety limits: those are tighter and applied by the
+# receiving side (`bridge.control.limits`).
+POS_MAX = 2.0
+"""m, per component. Positions are relative to the bridge's world origin at the task (the
+FRI driver's `origin`); the master sends its device position, which a desktop haptic device
+keeps within a few decimetres (delta.3: of the order of 0.4 m across), and the iiwa 14's tool
+point stays within 1.31 m (0.36 + 0.42 + 0.40 + 0.126 m, arm stretched) plus the tool of its
+base. 2 m holds both with the origin anywhere near the robot's desk workspace."""
+VEL_MAX = 10.0
+"""m/s, per component of the master velocity. The simulated operator moves at 10-25 mm/s and
+its transients reach 1.25 m/s; fast human arm movements peak at a few m/s, and a handle let
+go under the device's 20 N stays of that order in a desktop workspace. The slave does not act
+on v_m (it commands positions), so the bound is generous: 10 m/s."""
+FORCE_MAX = 200.0
+"""N. The master sends f_md within [0, f_max] (20 N by default; desktop haptic masters are
+rated 9-20 N continuous, `devices.forcedimension.RATED_FORCE_N`); the slave measures f_e with
+an ATI Gamma-class sensor whose Fz range is 200 N (SI-65-5), beyond which the reading is
+saturated anyway, and the task presses with 4 N (24.5 N at most in the simulations)."""
+STIFFNESS_MAX = 1e6
+"""N/m. The slave's estimators send only values within [k_min, k_max] (1e5 N/m by default,
+`ControlParams`), the estimates in the simulations reach 2.4e3 N/m, and a desktop haptic
+device renders up to about 1e4 N/m; 1e6 N/m leaves a decade for a configured k_max and excludes
+the absurd (a forged 1e7 N/m). 0 remains valid: the slave sends it before its first estimate."""
+COUNT_MAX = 2**32 - 1
+"""Per-contact counts (segment, episode). A segment is closed at most k_rate_hz = 100 times a
+second of contact (the previous MMT; the adaptive scheme's are far rarer), so 2^32 - 1 is
+over a year of continuous contact; a session has tens of episodes."""
 INT_MAX = 2**63 - 1
+"""Sequence numbers, send times (int64 nanoseconds), incarnations (`boot`, 62 random bits)
+and the telemetry's `rejected` total (a flood of forged messages can push it far beyond any
+rate of ours): the full int64 range, as before (their plausibility is checked elsewhere)."""
 
 
 class Sequenced(Protocol):
@@ -171,7 +204,7 @@ class MasterToSlave(_Wire):
         ("t_send_ns", "int", 0, INT_MAX),
         ("x_m", "vec3", -POS_MAX, POS_MAX),
         ("v_m", "vec3", -VEL_MAX, VEL_MAX),
-        ("f_md", "float", -FORCE_MAX, FORCE_MAX),
+        ("f_md", "float", 0.0, FORCE_MAX),  # the master sends max(f_md, 0): a contact pushes
         ("rendering", "bool", 0, 1),
         ("boot", "int", 0, INT_MAX),
     )
@@ -206,8 +239,8 @@ class SlaveToMaster(_Wire):
         ("seq", "int", 0, INT_MAX),
         ("t_send_ns", "int", 0, INT_MAX),
         ("k", "float", 0.0, STIFFNESS_MAX),
-        ("segment", "int", 0, INT_MAX),
-        ("episode", "int", 0, INT_MAX),
+        ("segment", "int", 0, COUNT_MAX),
+        ("episode", "int", 0, COUNT_MAX),
         ("contact", "bool", 0, 1),
         ("x_contact", "float", -POS_MAX, POS_MAX),
         ("f_e", "float", -FORCE_MAX, FORCE_MAX),

@@ -83,7 +83,7 @@ def test_missing_force_dimension_sdk_is_one_line(tmp_path):
     env = {**os.environ, "FDSDK": str(tmp_path), "HOME": str(tmp_path)}
     if Path("/usr/local/lib/libdrd.so").exists():
         pytest.skip("a real libdrd is installed in /usr/local/lib")
-    p = cli("master", "-c", str(CONFIGS / "master-delta3.toml"), "--no-log", env=env)
+    p = cli("master", "-c", str(CONFIGS / "master-delta3.toml"), "--no-log", "--insecure", env=env)
     assert p.returncode == 1
     lines = [ln for ln in p.stderr.splitlines() if ln.startswith("ammt master:")]
     assert len(lines) == 1 and "Force Dimension" in lines[0]
@@ -96,6 +96,7 @@ def test_fri_controller_that_never_answers_is_one_line():
         "-c",
         str(CONFIGS / "slave-sim-fri.toml"),
         "--no-log",
+        "--insecure",
         "--listen",
         "tcp/127.0.0.1:7469",
     )
@@ -107,11 +108,11 @@ def test_fri_controller_that_never_answers_is_one_line():
 def test_mismatched_sim_and_real_drivers_are_refused(tmp_path):
     cfg = tmp_path / "s.toml"
     cfg.write_text('[robot]\ndriver = "fri"\n')
-    p = cli("slave", "-c", str(cfg), "--no-log", "--listen", "tcp/127.0.0.1:7468")
+    p = cli("slave", "-c", str(cfg), "--no-log", "--insecure", "--listen", "tcp/127.0.0.1:7468")
     assert p.returncode == 1 and "simulated sensor" in p.stderr
     cfg.write_text('[robot]\ndriver = "fri"\nspeed = 3\n')
-    p = cli("slave", "-c", str(cfg), "--no-log")
+    p = cli("slave", "-c", str(cfg), "--no-log", "--insecure")
     assert p.returncode == 2 and "'speed' is not an option of driver 'fri'" in p.stderr
     cfg.write_text('[device]\ndriver = "haptx"\n')
-    p = cli("master", "-c", str(cfg), "--no-log")
+    p = cli("master", "-c", str(cfg), "--no-log", "--insecure")
     assert p.returncode == 2 and "available: sim, forcedimension" in p.stderr

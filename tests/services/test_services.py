@@ -12,25 +12,11 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from pairs import Pair
 
+from bridge.net.pairing import QUIET_KINDS
 from bridge.wire.messages import MasterToSlave, SlaveToMaster
 
 pytestmark = pytest.mark.slow  # every test here starts other processes
-
-
-@pytest.fixture
-def pair_factory(tmp_path):
-    made: list[Pair] = []
-
-    def make(**kw) -> Pair:
-        p = Pair(tmp_path, **kw)
-        made.append(p)
-        return p
-
-    yield make
-    for p in made:
-        p.close()
 
 
 def read_csv(path):
@@ -175,7 +161,9 @@ def test_malformed_input_is_rejected_counted_and_harmless(pair_factory):
     assert master["s2m"]["rejected_total"] == 5 * len(s2m_bad), master["s2m"]
     assert slave["m2s"]["rejected_total"] == 5 * len(m2s_bad), slave["m2s"]
     kinds = {"undecodable", "size", "shape", "type", "version", "range", "nonfinite"}
-    assert kinds == set(master["s2m"]["rejected"]) == set(slave["m2s"]["rejected"])
+    # messages in flight around the handshake are dropped too, under kinds of their own
+    assert kinds == set(master["s2m"]["rejected"]) - QUIET_KINDS
+    assert kinds == set(slave["m2s"]["rejected"]) - QUIET_KINDS
     assert pair.wait_master(60) == 0
     assert pair.stop("slave") == 0
     m = pair.summary("master")["metrics"]

@@ -98,6 +98,8 @@ def test_delay_jitter_loss_statistics():
         "reordered": 0,
         "delivered": n_ok,
         "in_flight": 0,
+        "queue_dropped": 0,
+        "rate_dropped": 0,
     }
 
 
@@ -267,7 +269,9 @@ def test_reorder_with_duplicates_counts_copies():
 def test_rate_limit_spaces_a_burst():
     size, rate_kbps = 125, 100.0  # 125 bytes * 8 / 100 kbit/s = 10 ms per message
     tx_ns = size * 8 / (rate_kbps * 1e3) * 1e9
-    shim: LinkShim = LinkShim(LinkSettings(rate_kbps=rate_kbps), seed=0)
+    # a queue bound above the burst's 490 ms, so nothing is dropped (tests/wire/
+    # test_link_safety.py checks the default bound, which drops the oldest)
+    shim: LinkShim = LinkShim(LinkSettings(rate_kbps=rate_kbps, max_queue_ms=60_000), seed=0)
     for i in range(50):
         shim.send(0, i, size=size)  # a burst: all at t = 0
     out = drain(shim)

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
+
+from bridge.wire.config import ConfigError, describe_range, show
 
 if TYPE_CHECKING:
     from typing import TypeAlias
@@ -29,3 +33,95 @@ def add_zenoh_args(p: argparse.ArgumentParser, connect_help: str) -> None:
         help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
     p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
+
+
+def _quote(s: str) -> str:
+    return s if s and s.isprintable() and " " not in s and len(s) <= 40 else show(s)
+
+
+def finite_float(
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    of: str | None = None,
+) -> Callable[[str], float]:
+    """An argparse `type=`: a finite float in the range (None: no bound on that side), else
+    "argument --duration: must be a finite number of seconds >= 0, got nan" and exit 2.
+
+    Flags that set a config key take no range here: the config's dataclass checks the value
+    (`check_flags` names the flag), so a flag and its key have one range."""
+    allowed = describe_range(lo, hi, lo_open=lo_open, hi_open=hi_open, of=of)
+
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            v = math.nan
+        ok = math.isfinite(v)
+        if ok and lo is not None:
+            ok = v > lo if lo_open else v >= lo
+        if ok and hi is not None:
+            ok = v < hi if hi_open else v <= hi
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be {allowed}, got {_quote(s)}")
+        return v
+
+    parse.__name__ = "finite_float"
+    return parse
+
+
+def integer(lo: int | None = None, hi: int | None = None) -> Callable[[str], int]:
+    """An argparse `type=`: an integer in [lo, hi] (None: no bound on that side)."""
+    allowed = describe_range(lo, hi, integer=True)
+
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {allowed}, got {_quote(s)}") from None
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"must be {allowed}, got {_quote(s)}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+T = TypeVar("T")
+
+
+def check_flags(
+    load: Callable[[argparse.Namespace], T], args: argparse.Namespace, flags: dict[str, str]
+) -> T:
+    """`load(args)` (a config from the files and the flags), naming the flag when the flags
+    make it fail: `flags` maps an attribute of `args` to its flag ("rate_hz": "--rate-hz").
+
+    On a `ConfigError`, the config without the flags is tried first: its own error is the one
+    to fix. Then each given flag alone (the others unset): the first that fails on its own is
+    named, "argument --rate-hz: rate_hz = 9000.0: must be ...". Otherwise the flags only fail
+    together, and the error says which were given."""
+    try:
+        return load(args)
+    except ConfigError as e:
+        first = e
+    given = [dest for dest in flags if getattr(args, dest, None) is not None]
+    if not given:
+        raise first
+
+    def only(keep: set[str]) -> argparse.Namespace:
+        ns = argparse.Namespace(**vars(args))
+        for dest in given:
+            if dest not in keep:
+                setattr(ns, dest, None)
+        return ns
+
+    load(only(set()))  # raises the config's own error, if it has one
+    for dest in given:
+        try:
+            load(only({dest}))
+        except ConfigError as e:
+            raise ConfigError(f"argument {flags[dest]}: {e.detail}", detail=e.detail) from None
+    names = ", ".join(flags[d] for d in given)
+    raise ConfigError(f"{first} (with {names})", detail=first.detail) from None

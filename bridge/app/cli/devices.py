@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from bridge.wire.config import ConfigError, load_toml
+from bridge.wire.config import ConfigError, build, load_toml, show
 
 if TYPE_CHECKING:
     from bridge.app.cli.common import Subparsers
@@ -13,8 +13,14 @@ if TYPE_CHECKING:
 
 def cmd_devices(args: argparse.Namespace) -> int:
     from bridge.app.check import check
+    from bridge.services.config import SimWorldConfig
 
     doc = load_toml(args.config)
+    for name in ("device", "robot", "sensor", "sim"):
+        if name in doc and not isinstance(doc[name], dict):
+            raise ConfigError(f"{args.config}: {name} = {show(doc[name])}: must be a table")
+    if "sim" in doc:  # the simulated drivers' task, object and seed
+        build(SimWorldConfig, doc["sim"], f"{args.config} [sim]")
     try:
         results = check(doc)
     except ValueError as e:

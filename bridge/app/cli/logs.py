@@ -4,16 +4,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from bridge.app.cli.common import add_zenoh_args
+from bridge.app.cli.common import add_zenoh_args, finite_float
 from bridge.wire.config import ConfigError
 
 if TYPE_CHECKING:
     from bridge.app.cli.common import Subparsers
+
+
+MAX_SECONDS = 1e6
+"""The longest --duration, --start or --end (11.6 days)."""
 
 
 def cmd_log(args: argparse.Namespace) -> int:
@@ -68,6 +73,17 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from bridge.logs import replay, resim
 
+    if args.end is not None and not args.end > args.start:
+        raise ConfigError(
+            f"argument --end: must be after --start ({args.start:g} s), got {args.end:g}"
+        )
+    for t in args.topics or ():
+        try:
+            re.compile(t)
+        except re.error as e:
+            raise ConfigError(
+                f"argument --topics: {t!r} is not a regular expression: {e}"
+            ) from None
     path = Path(args.file)
     if not path.exists():
         raise ConfigError(f"no such file: {path}")
@@ -180,7 +196,11 @@ def add_parsers(sub: Subparsers) -> None:
     rc.add_argument("--pair", default="demo")
     rc.add_argument("-o", "--output", required=True)
     add_zenoh_args(rc, "Zenoh endpoint (default tcp/127.0.0.1:7447)")
-    rc.add_argument("--duration", type=float, help="stop after this many seconds")
+    rc.add_argument(
+        "--duration",
+        type=finite_float(0.0, MAX_SECONDS, of="seconds"),
+        help="stop after this many seconds (0: until SIGINT)",
+    )
     rc.set_defaults(func=cmd_record)
 
     rp = sub.add_parser(
@@ -195,20 +215,34 @@ def add_parsers(sub: Subparsers) -> None:
     rp.add_argument("file")
     rp.add_argument("--resim", action="store_true", help="re-simulate instead of republishing")
     rp.add_argument("--json", action="store_true", help="with --resim: JSON output")
-    rp.add_argument("--rate", type=float, default=1.0, help="speed factor (2: twice as fast)")
+    rp.add_argument(
+        "--rate",
+        type=finite_float(1e-3, 1e3),
+        default=1.0,
+        help="speed factor, 0.001 to 1000 (2: twice as fast)",
+    )
     rp.add_argument("--loop", action="store_true", help="start over at the end")
     rp.add_argument(
         "--topics",
         nargs="+",
         help="topic names or regular expressions, e.g. /s2m/state or 's2m/.*'",
     )
-    rp.add_argument("--start", type=float, default=0.0, help="offset from the start, s")
-    rp.add_argument("--end", type=float, help="offset from the start where to stop, s")
+    rp.add_argument(
+        "--start",
+        type=finite_float(0.0, MAX_SECONDS, of="seconds"),
+        default=0.0,
+        help="offset from the start, s",
+    )
+    rp.add_argument(
+        "--end",
+        type=finite_float(0.0, MAX_SECONDS, of="seconds"),
+        help="offset from the start where to stop, s (after --start)",
+    )
     rp.add_argument("--pair", help="publish under this pair (default: the recorded one)")
     add_zenoh_args(rp, "Zenoh endpoint to connect to")
     rp.add_argument(
         "--warmup",
-        type=float,
+        type=finite_float(0.0, 60.0, of="seconds"),
         default=0.5,
         help="seconds between opening the session and the first message",
     )

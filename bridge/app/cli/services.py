@@ -9,7 +9,13 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
-from bridge.app.cli.common import add_zenoh_args, default_out
+from bridge.app.cli.common import (
+    add_zenoh_args,
+    check_flags,
+    default_out,
+    finite_float,
+    integer,
+)
 from bridge.control.params import Scheme
 from bridge.control.tasks import TASKS
 from bridge.wire.config import ConfigError
@@ -49,7 +55,55 @@ def _service_overrides(args: argparse.Namespace, role: str) -> dict[str, dict]:
     for key in ("task", "seed", "env"):
         if getattr(args, key, None) is not None:
             o["sim"][key] = getattr(args, key)
+    if getattr(args, "key", None):
+        o["pairing"] = {"key_file": args.key}
     return {k: v for k, v in o.items() if v}
+
+
+SERVICE_FLAGS = {
+    "rate_hz": "--rate-hz",
+    "duration": "--duration",
+    "wait_peer": "--wait-peer",
+    "pair": "--pair",
+    "mode": "--mode",
+    "listen": "--listen",
+    "connect": "--connect",
+    "delay_ms": "--delay-ms",
+    "scheme": "--scheme",
+    "task": "--task",
+    "seed": "--seed",
+    "env": "--env",
+    "key": "--key",
+}
+"""The flags `_service_overrides` puts into a master or slave config (attribute: flag)."""
+
+
+def refuse_real_drivers_without_key(cfg: Any, role: str, insecure: bool) -> None:
+    """Real hardware is commanded only over authenticated messages, unless --insecure."""
+    from bridge.wire.config import ConfigError
+
+    drivers = [cfg.device.driver] if role == "master" else [cfg.robot.driver, cfg.sensor.driver]
+    real = [d for d in drivers if d != "sim"]
+    if real and not cfg.pairing.key_file and not insecure:
+        raise ConfigError(
+            f"the {role} drives real hardware ({', '.join(real)}) but has no pair key: set "
+            f"[pairing] key_file or --key FILE (make one with `ammt key -o FILE`, the same "
+            f"file on both hosts), or pass --insecure to run without message authentication"
+        )
+
+
+def load_service_config(args: argparse.Namespace, role: str) -> Any:
+    """The master or slave config of `-c` and the flags, checked (registry included) before
+    anything starts; a bad value a flag gave names the flag."""
+    from bridge.app import registry
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+
+    kind = MasterServiceConfig if role == "master" else SlaveServiceConfig
+    return check_flags(
+        lambda ns: registry.load_config(kind, ns.config, _service_overrides(ns, role)),
+        args,
+        SERVICE_FLAGS,
+    )
 
 
 def cmd_service(args: argparse.Namespace) -> int:
@@ -57,12 +111,11 @@ def cmd_service(args: argparse.Namespace) -> int:
     from bridge.app import registry
     from bridge.net.transport import TransportError
     from bridge.services.common import setup_logging, stop_on_signals, write_json
-    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
     from devices.interfaces import DeviceError
 
     role = args.command
-    kind = MasterServiceConfig if role == "master" else SlaveServiceConfig
-    cfg = registry.load_config(kind, args.config, _service_overrides(args, role))
+    cfg = load_service_config(args, role)
+    refuse_real_drivers_without_key(cfg, role, args.insecure)
     log = setup_logging(role, args.verbose)
     stop = stop_on_signals()
     out = Path(args.out) if args.out else None
@@ -97,23 +150,39 @@ def cmd_service(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from bridge.app.demo import run_demo
+DEMO_FLAGS = {
+    "scheme": ("scheme", "--scheme"),
+    "delay_ms": ("delay_ms", "--delay-ms"),
+    "task": ("task", "--task"),
+    "duration": ("duration_s", "--duration"),
+    "seed": ("seed", "--seed"),
+    "master_rate": ("master_rate_hz", "--master-rate"),
+}
+"""`ammt demo`'s flags that reach the master's and slave's configs: attribute, the
+`run_demo` parameter it sets, the flag."""
 
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from bridge.app.demo import check_demo, run_demo
+
+    def demo_kwargs(ns: argparse.Namespace) -> dict[str, Any]:
+        """run_demo's parameters; a flag unset (by `check_flags`) is run_demo's default."""
+        kw: dict[str, Any] = {
+            param: getattr(ns, dest)
+            for dest, (param, _) in DEMO_FLAGS.items()
+            if getattr(ns, dest) is not None
+        }
+        return {**kw, "master_config": ns.master_config, "slave_config": ns.slave_config}
+
+    # both services' configs, as the two processes will load them, before either starts
+    check_flags(
+        lambda ns: check_demo(**demo_kwargs(ns)),
+        args,
+        {dest: flag for dest, (_, flag) in DEMO_FLAGS.items()},
+    )
     out = Path(args.out) if args.out else default_out("demo")
     say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    rc, summary = run_demo(
-        out,
-        scheme=args.scheme,
-        delay_ms=args.delay_ms,
-        task=args.task,
-        duration_s=args.duration,
-        seed=args.seed,
-        master_rate_hz=args.master_rate,
-        master_config=args.master_config,
-        slave_config=args.slave_config,
-        say=say,
-    )
+    rc, summary = run_demo(out, **demo_kwargs(args), say=say)
     if args.json:
         print(json.dumps(summary))
     elif summary:
@@ -170,12 +239,11 @@ def cmd_standins(args: argparse.Namespace) -> int:
     from devices.netft import RDT_PORT, NetFTSensor
     from sim_backends.standins.runner import SlaveStandins
 
-    overrides = {
-        "sim": {
-            k: getattr(args, k) for k in ("env", "task", "seed") if getattr(args, k) is not None
-        }
-    }
-    cfg = load_config(SlaveServiceConfig, args.config, overrides)
+    def load(ns: argparse.Namespace) -> SlaveServiceConfig:
+        sim = {k: getattr(ns, k) for k in ("env", "task", "seed") if getattr(ns, k) is not None}
+        return load_config(SlaveServiceConfig, ns.config, {"sim": sim})
+
+    cfg = check_flags(load, args, {"env": "--env", "task": "--task", "seed": "--seed"})
     log = setup_logging("standins")
     ro, so, st = cfg.robot.options, cfg.sensor.options, cfg.standins
     if cfg.robot.driver != "fri" or cfg.sensor.driver != "netft":
@@ -260,27 +328,64 @@ def _add_service_parser(sub: Subparsers, role: str) -> None:
     p.add_argument(
         "--delay-ms",
         dest="delay_ms",
-        type=float,
-        help=f"link shim delay on this side's egress ({role} to {other}), ms",
+        type=finite_float(of="ms"),
+        help=f"link shim delay on this side's egress ({role} to {other}), ms, 0 to 60000",
     )
-    p.add_argument("--rate-hz", dest="rate_hz", type=float, help="loop rate")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument(
+        "--rate-hz", dest="rate_hz", type=finite_float(of="Hz"), help="loop rate, 1 to 4000 Hz"
+    )
+    p.add_argument(
+        "--duration",
+        type=finite_float(of="seconds"),
+        help="stop after this many seconds (0: until stopped)",
+    )
     p.add_argument("--task", choices=list(TASKS), help="simulated task (sim drivers)")
-    p.add_argument("--seed", type=int, help="simulated subject / sensor noise (sim drivers)")
+    p.add_argument(
+        "--seed", type=integer(), help="simulated subject / sensor noise (sim drivers), >= 0"
+    )
     if role == "slave":
         p.add_argument("--env", choices=list(ENVIRONMENTS), help="simulated object")
     else:
         p.add_argument(
             "--wait-peer",
             dest="wait_peer",
-            type=float,
-            help="seconds to wait for the slave at start (default 10)",
+            type=finite_float(of="seconds"),
+            help="seconds to wait for the slave at start, 0 to 3600 (default 10)",
         )
     p.add_argument("--out", help="write series.csv and summary.json here at exit")
     p.add_argument("--log", help=f"MCAP log of every exchange (default runs/{role}-<time>.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not record")
+    p.add_argument(
+        "--key",
+        metavar="FILE",
+        help="pair key file (64 hex digits; `ammt key -o FILE`): every message then carries "
+        "a MAC and unauthenticated ones are dropped; sets [pairing] key_file",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow real drivers without a pair key (no message authentication)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_service)
+
+
+def cmd_key(args: argparse.Namespace) -> int:
+    """ammt key -o FILE: a fresh pair key."""
+    from bridge.wire.auth import generate_key
+    from bridge.wire.config import ConfigError
+
+    path = Path(args.output)
+    if path.exists() and not args.force:
+        raise ConfigError(
+            f"{path} exists: pass --force to replace it (both sides need the new one)"
+        )
+    generate_key(path)
+    print(
+        f"wrote a pair key to {path} (readable by you only); give both sides the same file",
+        file=sys.stderr,
+    )
+    return 0
 
 
 def _add_query_parsers(sub: Subparsers) -> None:
@@ -307,15 +412,30 @@ def _add_query_parsers(sub: Subparsers) -> None:
             metavar="ENDPOINT",
             help="a Zenoh endpoint of the pair (default tcp/127.0.0.1:7447)",
         )
-        q.add_argument("--timeout", type=float, default=2.0)
+        q.add_argument(
+            "--timeout",
+            type=finite_float(0.0, 600.0, lo_open=True, of="seconds"),
+            default=2.0,
+            help="seconds to wait for the answer (default 2)",
+        )
         q.set_defaults(func=cmd_query)
 
 
 def add_parsers(sub: Subparsers) -> None:
-    """ammt master, slave, status, link."""
+    """ammt master, slave, status, link, key."""
     _add_service_parser(sub, "master")
     _add_service_parser(sub, "slave")
     _add_query_parsers(sub)
+    k = sub.add_parser(
+        "key",
+        help="make a pair key (message authentication)",
+        description="Write 32 random bytes as hex to FILE, readable by its owner only. Give "
+        "master and slave the same file ([pairing] key_file or --key): every message then "
+        "carries an HMAC-SHA256 MAC and unauthenticated ones are dropped.",
+    )
+    k.add_argument("-o", "--output", required=True, metavar="FILE")
+    k.add_argument("--force", action="store_true", help="replace an existing file")
+    k.set_defaults(func=cmd_key)
 
 
 def add_demo_parsers(sub: Subparsers) -> None:
@@ -333,7 +453,7 @@ def add_demo_parsers(sub: Subparsers) -> None:
     si.add_argument("-c", "--config", required=True, help="the slave's TOML config")
     si.add_argument("--env", choices=list(ENVIRONMENTS))
     si.add_argument("--task", choices=list(TASKS))
-    si.add_argument("--seed", type=int)
+    si.add_argument("--seed", type=integer(), help="the simulated object's noise, >= 0")
     si.set_defaults(func=cmd_standins)
 
     d = sub.add_parser(
@@ -350,23 +470,23 @@ def add_demo_parsers(sub: Subparsers) -> None:
     d.add_argument(
         "--delay-ms",
         dest="delay_ms",
-        type=float,
+        type=finite_float(of="ms"),
         default=50.0,
-        help="one-way delay each direction, ms (default 50)",
+        help="one-way delay each direction, ms, 0 to 60000 (default 50)",
     )
     d.add_argument("--task", choices=list(TASKS), default="press")
     d.add_argument(
         "--duration",
-        type=float,
+        type=finite_float(of="seconds"),
         default=20.0,
         help="longest the master runs, s; it stops earlier when the operator is "
         "done (the press takes about 12 s) (default 20)",
     )
-    d.add_argument("--seed", type=int, default=0, help="virtual subject (default 0)")
+    d.add_argument("--seed", type=integer(), default=0, help="virtual subject (default 0)")
     d.add_argument(
         "--master-rate",
         dest="master_rate",
-        type=float,
+        type=finite_float(of="Hz"),
         default=1000.0,
         help="master loop rate, Hz (default 1000, up to 4000)",
     )

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from bridge.app.cli.common import default_out
+from bridge.app.cli.common import check_flags, default_out, finite_float, integer
 from bridge.control.params import ControlParams, Scheme
 from bridge.control.tasks import TASKS
 from bridge.sim import SimConfig, simulate
 from bridge.sim.output import plot_run, write_csv, write_summary
-from bridge.wire.config import ConfigError, build, load_toml
+from bridge.wire.config import ConfigError, build, load_toml, show
 from sim_backends.environments import ENVIRONMENTS
 from sim_backends.operator import Subject
 
@@ -34,6 +35,9 @@ def _sim_config(args: argparse.Namespace, flags: dict[str, str]) -> SimConfig:
                 f"{args.config}: unknown table(s) {', '.join(sorted(unknown))}; "
                 "allowed: sim, control, subject"
             )
+        for name in ("sim", "control", "subject"):
+            if not isinstance(doc.get(name, {}), dict):
+                raise ConfigError(f"{args.config}: {name} = {show(doc[name])}: must be a table")
         table = dict(doc.get("sim", {}))
         control = dict(doc.get("control", {}))
         subject = dict(doc.get("subject", {}))
@@ -58,6 +62,9 @@ def _sim_config(args: argparse.Namespace, flags: dict[str, str]) -> SimConfig:
     return sim
 
 
+MAX_SUBJECTS = 100_000
+"""`ammt experiment contact --subjects`: at most this many virtual subjects."""
+
 SIM_FLAGS = {
     "scheme": "scheme",
     "task": "task",
@@ -68,8 +75,17 @@ SIM_FLAGS = {
 }
 
 
+def sim_config(args: argparse.Namespace, flags: dict[str, str]) -> SimConfig:
+    """`_sim_config`, an error caused by a flag naming the flag (`check_flags`)."""
+    return check_flags(
+        lambda ns: _sim_config(ns, flags),
+        args,
+        {dest: "--" + dest.replace("_", "-") for dest in flags.values()},
+    )
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
-    cfg = _sim_config(args, SIM_FLAGS)
+    cfg = sim_config(args, SIM_FLAGS)
     if not args.json:
         print(
             f"simulating {cfg.scheme.value} / {cfg.task} / {cfg.env}, "
@@ -117,7 +133,19 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             raise ConfigError(f"--delays {args.delays!r}: expected numbers like 0,50,250") from None
     if args.subjects < 1:
         raise ConfigError(f"--subjects {args.subjects}: must be at least 1")
-    base = _sim_config(args, {"env": "env", "seed": "seed"})
+    base = sim_config(args, {"env": "env", "seed": "seed"})
+    # every run's config is checked before the first run: each delay, the last seed
+    for d in delays:
+        try:
+            dataclasses.replace(base, delay_ms=d, duration_s=None)
+        except ValueError as e:
+            raise ConfigError(f"argument --delays: {e}", detail=str(e)) from None
+    try:
+        dataclasses.replace(base, seed=base.seed + args.subjects - 1, duration_s=None)
+    except ValueError as e:
+        raise ConfigError(
+            f"argument --subjects: seeds {base.seed} to {base.seed + args.subjects - 1}: {e}"
+        ) from None
     schemes = tuple(Scheme)
     if args.schemes:
         names = [x.strip() for x in args.schemes.split(",")]
@@ -171,13 +199,17 @@ def add_parsers(sub: Subparsers) -> None:
     s.add_argument(
         "--delay-ms",
         dest="delay_ms",
-        type=float,
-        help="one-way delay in each direction, ms (default 50)",
+        type=finite_float(of="ms"),
+        help="one-way delay in each direction, ms, 0 to 10000 (default 50)",
     )
     s.add_argument(
-        "--duration", type=float, help="seconds of virtual time (default: press 14, slide 18)"
+        "--duration",
+        type=finite_float(of="seconds"),
+        help="seconds of virtual time, up to 1e5 (default: press 14, slide 18)",
     )
-    s.add_argument("--seed", type=int, help="virtual subject and sensor noise (default 0)")
+    s.add_argument(
+        "--seed", type=integer(), help="virtual subject and sensor noise, >= 0 (default 0)"
+    )
     s.add_argument("--out", help="output directory (default runs/sim-<time>)")
     s.add_argument(
         "--json",
@@ -209,10 +241,10 @@ def add_parsers(sub: Subparsers) -> None:
         help="TOML file: [control] and [subject] apply to every "
         "run ([subject] keys fix those fields of every drawn subject)",
     )
-    c.add_argument("--seed", type=int, help="first virtual subject (default 0)")
+    c.add_argument("--seed", type=integer(), help="first virtual subject (default 0)")
     c.add_argument(
         "--subjects",
-        type=int,
+        type=integer(1, MAX_SUBJECTS),
         default=1,
         help="virtual subjects (seeds seed .. seed+N-1); with N > 1 the table "
         "counts stable runs and gives medians (default 1)",

@@ -1,0 +1,122 @@
+"""Pairing and authentication: the peer filter's rules, the handshake records, the MAC."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from bridge.net.pairing import PairReply, PairRequest, PeerFilter, params_digest
+from bridge.wire.auth import MAC_BYTES, Authenticator, PairKeyError, generate_key, load_key
+from bridge.wire.messages import WireError
+
+MS = 1_000_000
+KEY = bytes(range(32))
+
+
+def paired(max_age_ms: float = 250.0) -> PeerFilter:
+    f = PeerFilter(max_rate_hz=1000.0, max_age_ns=int(max_age_ms * MS))
+    f.pair(boot=7, next_seq=100, now_ns=0)
+    return f
+
+
+def test_unpaired_filter_accepts_nothing():
+    f = PeerFilter(1000.0, 250 * MS)
+    assert f.check(7, 1, 0, 0) == "unpaired"
+
+
+def test_only_the_paired_incarnation_is_accepted():
+    f = paired()
+    assert f.check(8, 100, 0, MS) == "foreign"
+    assert f.check(7, 100, 0, MS) is None
+
+
+def test_sequence_must_advance():
+    f = paired()
+    assert f.check(7, 100, 0, MS) is None
+    assert f.check(7, 100, 0, 2 * MS) == "stale"  # a duplicate
+    assert f.check(7, 99, 0, 2 * MS) == "before-pairing"  # in flight at the handshake
+    assert f.check(7, 99, 0, 2000 * MS) == "stale"  # later: a replay
+    assert f.check(7, 101, 2000 * MS, 2001 * MS) is None
+
+
+def test_a_huge_sequence_number_cannot_lock_the_peer_out():
+    """The single-packet hijack: seq 2^63 - 1 with the real incarnation."""
+    f = paired()
+    assert f.check(7, 2**63 - 1, 0, MS) == "seq-jump"
+    # the real peer carries on
+    assert f.check(7, 100, 0, 2 * MS) is None
+    assert f.check(7, 101, 0, 3 * MS) is None
+
+
+def test_sequence_may_advance_as_fast_as_time_allows():
+    f = paired()
+    # 1 s of silence at up to 1 kHz: 2000 + slack numbers are plausible, 10^6 are not
+    assert f.check(7, 100 + 1_000_000, 0, 1000 * MS) == "seq-jump"
+    assert f.check(7, 100 + 1500, 0, 1000 * MS) is None
+
+
+def test_a_message_that_waited_much_longer_than_the_fastest_is_silence():
+    f = paired(max_age_ms=250.0)
+    # clocks differ by an unknown offset: only the excess over the fastest delay counts
+    offset = 123_456 * MS
+    assert f.check(7, 100, -offset, 50 * MS) is None  # 50 ms + offset
+    assert f.check(7, 101, 10 * MS - offset, 60 * MS + 200 * MS) is None  # 250 ms
+    assert f.check(7, 102, 20 * MS - offset, 20 * MS + 50 * MS + 6000 * MS) == "old"
+    assert f.check(7, 103, 6000 * MS - offset, 6000 * MS + 51 * MS) is None
+
+
+@given(st.lists(st.tuples(st.integers(-5, 10**6), st.integers(0, 10**9)), max_size=50))
+def test_accepted_sequence_numbers_strictly_increase(msgs):
+    f = paired(max_age_ms=0)
+    last = 99
+    now = 0
+    for dseq, dt in msgs:
+        now += dt
+        if f.check(7, last + dseq, 0, now) is None:
+            assert last + dseq > last
+            last = last + dseq
+
+
+def test_pair_records_round_trip_and_validate():
+    req = PairRequest(2**62, "adaptive", params_digest("{}"), 5)
+    assert PairRequest.from_wire(req.to_wire()) == req
+    rep = PairReply(True, 9, 11, "")
+    assert PairReply.from_wire(rep.to_wire()) == rep
+    for bad in (b"", b"\x93\x01\x02\x03", PairReply(False, 1, 2, "x").to_wire()):
+        with pytest.raises(WireError):
+            PairRequest.from_wire(bad)
+    with pytest.raises(WireError):
+        PairRequest.from_wire(PairRequest(-1 % 2**63, "a", "b", 0).to_wire()[:-1])
+
+
+def test_mac_round_trip_and_per_direction_context():
+    m2s = Authenticator(KEY, "demo", "m2s")
+    s2m = Authenticator(KEY, "demo", "s2m")
+    other_pair = Authenticator(KEY, "lab2", "m2s")
+    signed = m2s.sign(b"payload")
+    assert len(signed) == len(b"payload") + MAC_BYTES
+    assert m2s.verify(signed) == b"payload"
+    for wrong in (s2m, other_pair, Authenticator(bytes(32), "demo", "m2s")):
+        with pytest.raises(WireError) as e:
+            wrong.verify(signed)
+        assert e.value.kind == "mac"
+    tampered = bytearray(signed)
+    tampered[0] ^= 1
+    with pytest.raises(WireError):
+        m2s.verify(bytes(tampered))
+    with pytest.raises(WireError):
+        m2s.verify(b"short")
+
+
+def test_key_files(tmp_path):
+    p = generate_key(tmp_path / "pair.key")
+    assert len(load_key(p)) == 32
+    assert (p.stat().st_mode & 0o077) == 0
+    (tmp_path / "bad.key").write_text("nothex")
+    for bad in (tmp_path / "bad.key", tmp_path / "missing.key"):
+        with pytest.raises(PairKeyError):
+            load_key(bad)
+    (tmp_path / "short.key").write_text("ab" * 8)
+    with pytest.raises(PairKeyError, match="32 bytes"):
+        load_key(tmp_path / "short.key")

@@ -1,0 +1,182 @@
+"""Fault tests on a running pair (two processes on 127.0.0.1, simulated drivers, 4 N press):
+forged, replayed and second-peer messages never change what the slave commands.
+
+Each test reads the services' own status, summaries and series. The forged messages are
+put on the bus by this test's own Zenoh session, as an attacker on the network would."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from pairs import Pair
+
+from bridge.wire.auth import Authenticator, generate_key
+from bridge.wire.messages import MasterToSlave, SlaveToMaster
+
+pytestmark = pytest.mark.slow
+
+F_TARGET = 4.0
+F_BOUND = F_TARGET + 1.0
+"""The slave's measured force in these runs stays under this (a normal run peaks at about
+4.02 N; the attacks below asked for 30 N and more)."""
+
+
+def slave_f_e(pair: Pair) -> np.ndarray:
+    path = pair.tmp / f"slave{pair.n_slave}" / "series.csv"
+    names = path.read_text().splitlines()[0].split(",")
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return data[:, names.index("f_e")]
+
+
+def run_to_end(pair: Pair) -> dict:
+    assert pair.wait_master(60) == 0
+    assert pair.stop("slave") == 0
+    return pair.summary("master")["metrics"]
+
+
+def forged_m2s(boot: int, seq: int, f_md: float, x: float = 0.0) -> bytes:
+    return MasterToSlave(
+        seq, time.monotonic_ns(), (x, 0.08, -0.0127), (0.0, 0.0, 0.0), f_md, True, boot
+    ).to_wire()
+
+
+def test_one_forged_packet_with_a_huge_sequence_number_does_not_hijack(pair_factory):
+    """Measured before: seq 2^63 - 1 with the real master's incarnation and f_md = 30 N
+    locked the master out and pressed at 30 N for 21 s. Without a key, the sequence rule
+    alone stops it."""
+    pair = pair_factory(delay_ms=20.0, duration_s=16.0)
+    pair.start_slave()
+    pair.start_master()
+    st = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
+    session = pair.open_session()
+    pub = session.declare_publisher(f"ammt/{pair.pair}/m2s/state")
+    time.sleep(0.3)
+    pub.put(forged_m2s(st["boot"], 2**63 - 1, 30.0))
+    time.sleep(1.0)
+    slave = pair.status("slave")
+    assert slave["m2s"]["rejected"].get("seq-jump") == 1
+    received = slave["m2s"]["received"]
+    time.sleep(0.5)
+    assert pair.status("slave")["m2s"]["received"] > received + 100  # the real master goes on
+    pub.undeclare()
+    m = run_to_end(pair)
+    assert m["stable"] and m["task_completed"]
+    assert slave_f_e(pair).max() < F_BOUND
+
+
+def test_forged_incarnations_and_replays_are_never_accepted(pair_factory):
+    """A forged sender at 2 kHz (measured before: the slave alternated between master and
+    attacker) and replays of the real master's own messages: all rejected."""
+    pair = pair_factory(delay_ms=20.0, duration_s=16.0)
+    pair.start_slave()
+    pair.start_master()
+    st = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
+    session = pair.open_session()
+    seen: list[bytes] = []
+    sub = session.declare_subscriber(
+        f"ammt/{pair.pair}/m2s/state", lambda s: seen.append(s.payload.to_bytes())
+    )
+    pub = session.declare_publisher(f"ammt/{pair.pair}/m2s/state")
+    time.sleep(0.5)
+    sub.undeclare()
+    n = 0
+    for i in range(2000):  # 1 s at 2 kHz: another incarnation
+        pub.put(forged_m2s(st["boot"] ^ 1, i + 1, 30.0, x=0.08))
+        n += 1
+        time.sleep(0.0005)
+    for data in seen[:500]:  # replays of what the master really sent
+        pub.put(data)
+    pub.undeclare()
+    time.sleep(0.5)
+    rej = pair.status("slave")["m2s"]["rejected"]
+    assert rej.get("foreign", 0) == n
+    assert rej.get("stale", 0) + rej.get("old", 0) == min(500, len(seen))
+    m = run_to_end(pair)
+    assert m["stable"] and m["task_completed"]
+    assert slave_f_e(pair).max() < F_BOUND
+
+
+def test_a_second_master_is_refused_and_the_pair_carries_on(pair_factory, tmp_path):
+    pair = pair_factory(delay_ms=20.0, duration_s=14.0)
+    pair.start_slave()
+    pair.start_master()
+    pair.wait_master_state(lambda s: s["f_m"] > 1.0, 30, "contact")
+    second = Pair(tmp_path / "second", duration_s=5.0)
+    (tmp_path / "second").mkdir()
+    second.port, second.pair, second.endpoint = pair.port, pair.pair, pair.endpoint
+    second.start_master()
+    try:
+        rc = second.wait_master(30)
+    finally:
+        second.close()
+    log = (tmp_path / "second" / "master.log").read_text()
+    assert rc == 1, log
+    assert "refused to pair" in log or "already running" in log, log
+    assert "Traceback" not in log
+    m = run_to_end(pair)
+    assert m["stable"] and m["task_completed"]
+    assert slave_f_e(pair).max() < F_BOUND
+
+
+def test_replays_after_the_slave_is_killed_do_not_keep_the_master_rendering(pair_factory):
+    """Measured before: stale replays of a killed slave's messages kept the master rendering
+    about 4 N for 3 s (the watchdog counted any arrival)."""
+    pair = pair_factory(delay_ms=20.0, duration_s=30.0)
+    pair.start_slave()
+    pair.start_master()
+    session = pair.open_session()
+    seen: list[bytes] = []
+    sub = session.declare_subscriber(
+        f"ammt/{pair.pair}/s2m/state", lambda s: seen.append(s.payload.to_bytes())
+    )
+    pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
+    sub.undeclare()
+    os.kill(pair.slave.pid, signal.SIGKILL)
+    pair.slave.wait()
+    pub = session.declare_publisher(f"ammt/{pair.pair}/s2m/state")
+    t_end = time.monotonic() + 2.0
+    i = 0
+    while time.monotonic() < t_end:  # replay at the slave's rate
+        pub.put(seen[i % len(seen)])
+        i += 1
+        time.sleep(1 / 450)
+    st = pair.status("master")
+    pub.undeclare()
+    assert st["watchdog"]["tripped"] and st["f_m"] == 0.0, st
+    assert st["s2m"]["rejected_total"] >= i - 5
+    assert SlaveToMaster.from_wire(seen[-1]).f_e > 1.0  # they did carry a contact force
+    pair.stop("master")
+
+
+def test_with_a_pair_key_unauthenticated_messages_never_arrive(pair_factory, tmp_path):
+    key = generate_key(tmp_path / "pair.key")
+    other = generate_key(tmp_path / "other.key")
+    cfg = tmp_path / "pairing.toml"
+    cfg.write_text(f'[pairing]\nkey_file = "{key}"\n')
+    pair = pair_factory(
+        delay_ms=20.0, duration_s=14.0, extra_master=["-c", str(cfg)], extra_slave=["-c", str(cfg)]
+    )
+    pair.start_slave()
+    pair.start_master()
+    st = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
+    assert st["pairing"]["authenticated"]
+    session = pair.open_session()
+    pub = session.declare_publisher(f"ammt/{pair.pair}/m2s/state")
+    time.sleep(0.3)
+    seq = 10**6
+    wrong = Authenticator(bytes.fromhex(other.read_text().strip()), pair.pair, "m2s")
+    right_dir_wrong_key = [wrong.sign(forged_m2s(st["boot"], seq + i, 30.0)) for i in range(50)]
+    unsigned = [forged_m2s(st["boot"], seq + 100 + i, 30.0) for i in range(50)]
+    for data in right_dir_wrong_key + unsigned:
+        pub.put(data)
+    pub.undeclare()
+    time.sleep(0.5)
+    rej = pair.status("slave")["m2s"]["rejected"]
+    assert rej.get("mac", 0) == 100, rej
+    m = run_to_end(pair)
+    assert m["stable"] and m["task_completed"]
+    assert slave_f_e(pair).max() < F_BOUND
