@@ -31,8 +31,12 @@ from master_work import run_master_loop
 from bridge.app.demo import free_port
 from bridge.net.inbox import Inbox
 from bridge.net.transport import ShimPump, TransportConfig, control_publisher, open_session
+from bridge.wire.auth import Authenticator
 from bridge.wire.link import LinkSettings
 from bridge.wire.messages import MasterToSlave
+
+BENCH_KEY = bytes(range(32))
+"""A fixed key for the authenticated path (the benchmark's own, never a pair's)."""
 
 
 def pong(endpoint: str) -> None:
@@ -46,15 +50,26 @@ def pong(endpoint: str) -> None:
     inbox.listeners.append(lambda m, t: pump.submit(m.to_wire()))
     s.declare_subscriber("bench/raw/ping", lambda smp: raw_out.put(smp.payload.to_bytes()))
     s.declare_subscriber("bench/svc/ping", inbox.on_sample)
+    mac_pump = ShimPump(control_publisher(s, "bench/mac/pong").put, LinkSettings())
+    sign = Authenticator(BENCH_KEY, "bench", "s2m").sign
+    mac_in: Inbox[MasterToSlave] = Inbox(
+        MasterToSlave, "mac-ping", auth=Authenticator(BENCH_KEY, "bench", "m2s")
+    )
+    mac_in.listeners.append(lambda m, t: mac_pump.submit(sign(m.to_wire())))
+    s.declare_subscriber("bench/mac/ping", mac_in.on_sample)
     print("ready", flush=True)
     sys.stdin.readline()  # parent closes stdin to stop us
     pump.close()
+    mac_pump.close()
     s.close()
 
 
-def ping_both(s: zenoh.Session, n: int, period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Alternate one raw and one services round trip, n times each, so both see the same
-    machine noise; returns one-way latencies (half the round trip) in us."""
+def ping_both(
+    s: zenoh.Session, n: int, period_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Alternate one raw, one services and one authenticated services round trip, n times
+    each, so all see the same machine noise; returns one-way latencies (half the round
+    trip) in us."""
     got = threading.Event()
     raw: list[int] = []
     svc: list[int] = []
@@ -73,9 +88,22 @@ def ping_both(s: zenoh.Session, n: int, period_s: float) -> tuple[np.ndarray, np
         got.set()
 
     inbox.listeners.append(on_svc)
+    mac: list[int] = []
+    mac_pump = ShimPump(control_publisher(s, "bench/mac/ping").put, LinkSettings())
+    sign = Authenticator(BENCH_KEY, "bench", "m2s").sign
+    mac_in: Inbox[MasterToSlave] = Inbox(
+        MasterToSlave, "mac-pong", auth=Authenticator(BENCH_KEY, "bench", "s2m")
+    )
+
+    def on_mac(m, t):
+        mac.append(t - m.t_send_ns)
+        got.set()
+
+    mac_in.listeners.append(on_mac)
     subs = [
         s.declare_subscriber("bench/raw/pong", on_raw),
         s.declare_subscriber("bench/svc/pong", inbox.on_sample),
+        s.declare_subscriber("bench/mac/pong", mac_in.on_sample),
     ]
     time.sleep(0.5)
     payload = bytes(64)
@@ -92,11 +120,40 @@ def ping_both(s: zenoh.Session, n: int, period_s: float) -> tuple[np.ndarray, np
         pump.submit(m.to_wire())
         got.wait(0.5)
         time.sleep(period_s)
+        got.clear()
+        m = MasterToSlave(
+            i + 1, time.monotonic_ns(), (0.01, 0.02, 0.03), (0.0, 0.0, -0.01), 1.5, True, 7
+        )
+        mac_pump.submit(sign(m.to_wire()))
+        got.wait(0.5)
+        time.sleep(period_s)
     for sub in subs:
         sub.undeclare()
     pump.close()
+    mac_pump.close()
     raw_pub.undeclare()
-    return np.array(raw, dtype=float) / 2e3, np.array(svc, dtype=float) / 2e3
+    return (
+        np.array(raw, dtype=float) / 2e3,
+        np.array(svc, dtype=float) / 2e3,
+        np.array(mac, dtype=float) / 2e3,
+    )
+
+
+def mac_cost_us(n: int = 20000) -> tuple[float, float]:
+    """Per message, in this process: sign + verify of an m2s payload, and encode + decode
+    (with validation) of the same message, in us (best of 5)."""
+    import timeit
+
+    a = Authenticator(BENCH_KEY, "bench", "m2s")
+    m = MasterToSlave(1, 1, (0.01, 0.02, 0.03), (0.0, 0.0, -0.01), 1.5, True, 7)
+    data = m.to_wire()
+    mac = min(timeit.repeat(lambda: a.verify(a.sign(data)), number=n, repeat=5)) / n * 1e6
+    wire = (
+        min(timeit.repeat(lambda: MasterToSlave.from_wire(m.to_wire()), number=n, repeat=5))
+        / n
+        * 1e6
+    )
+    return mac, wire
 
 
 def shim_error(n: int, delay_ms: float = 50.0) -> np.ndarray:
@@ -145,7 +202,7 @@ def main() -> None:
     assert child.stdout.readline().strip() == "ready"
     s = open_session(TransportConfig(pair="bench", connect=(endpoint,)))
     try:
-        raw_a, svc_a = ping_both(s, args.messages, 0.0005)
+        raw_a, svc_a, mac_a = ping_both(s, args.messages, 0.0005)
     finally:
         s.close()
         child.stdin.close()
@@ -157,6 +214,16 @@ def main() -> None:
     print(f"  services transport p50 {s50:7.1f} us   p99 {s99:7.1f} us")
     print(
         f"  ratio services/raw p50 {s50 / r50:7.2f}      p99 {s99 / r99:7.2f}   (target p50 <= 1.3)"
+    )
+    a50, a99 = pct(mac_a)
+    print(
+        f"  services + MAC     p50 {a50:7.1f} us   p99 {a99:7.1f} us   "
+        f"ratio to raw p50 {a50 / r50:.2f}, to services {a50 / s50:.2f}"
+    )
+    mac_us, wire_us = mac_cost_us()
+    print(
+        f"MAC per message (sign + verify, HMAC-SHA256/128): {mac_us:.2f} us; "
+        f"encode + decode with validation: {wire_us:.2f} us"
     )
     e = shim_error(2000)
     e50, e99 = pct(e)

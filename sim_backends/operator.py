@@ -51,6 +51,28 @@ class Subject:
     v_slide: float = 25 * MM
     hold_s: float = 5.0
 
+    def __post_init__(self) -> None:
+        # wide enough for any person and any study design; values outside are typos
+        ranges = {
+            "hand_mass": (1e-3, 10.0, "kg"),
+            "hand_damping": (0.0, 1000.0, "N s/m"),
+            "hand_stiffness": (1e-3, 1e5, "N/m"),
+            "visual_delay": (0.0, 2.0, "s"),
+            "proprio_delay": (0.0, 2.0, "s"),
+            "gain": (1e-6, 1.0, "m/(N s)"),
+            "v_reg_max": (1e-6, 1.0, "m/s"),
+            "v_approach": (1e-6, 1.0, "m/s"),
+            "v_release": (1e-6, 1.0, "m/s"),
+            "v_slide": (1e-6, 1.0, "m/s"),
+            "hold_s": (0.1, 600.0, "s"),
+        }
+        for name, (lo, hi, unit) in ranges.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                raise ValueError(
+                    f"{name} = {v!r}: must be a finite number in [{lo:g}, {hi:g}] {unit}"
+                )
+
     @classmethod
     def sample(cls, rng: np.random.Generator, spread: float = 0.25) -> Subject:
         """A subject drawn from the population (every field mean * U(1-spread, 1+spread);

@@ -18,7 +18,7 @@ from bridge.control.estimators import ForgettingRLS
 
 
 class AdaptiveForceController:
-    __slots__ = ("k_f", "rls", "tau_ff", "x_sd", "f_sd_prev", "df_sd", "v_max")
+    __slots__ = ("k_f", "rls", "tau_ff", "x_sd", "f_sd_prev", "df_sd", "v_max", "v_press")
 
     def __init__(
         self, k_f: float, rls: ForgettingRLS, tau_ff: float = 0.02, v_max: float = 0.1
@@ -27,6 +27,8 @@ class AdaptiveForceController:
         self.rls = rls
         self.tau_ff = tau_ff
         self.v_max = v_max
+        self.v_press = v_max
+        """Speed limit towards the object (pressing harder); `v_max` bounds the release."""
         self.x_sd = 0.0
         self.f_sd_prev = 0.0
         self.df_sd = 0.0
@@ -48,7 +50,7 @@ class AdaptiveForceController:
         v = -(self.k_f * (f_sd - f_e) + self.df_sd / k_fc)
         if v > self.v_max:
             v = self.v_max
-        elif v < -self.v_max:
-            v = -self.v_max
+        elif v < -self.v_press:
+            v = -self.v_press
         self.x_sd += v * dt
         return self.x_sd

@@ -419,6 +419,12 @@ collaborative operation and KUKA's T1 mode (250 mm/s), the FRI driver's default
 in the tasks; only the transients of a released handle are faster, and the robot cannot
 follow them anyway."""
 
+V_CONTACT = 0.02
+"""m/s. In contact, force control presses (moves into the object) at most this fast; it
+releases at full speed. The operator's presses move at 10-20 mm/s, and a faster catch-up
+after an outage (measured: 80 mm/s against a 30 ms robot lag) overshoots the commanded
+force by more than 1 N."""
+
 FORCE_RATE_N_PER_S = 30.0
 """Largest change of the slave's force command (N/s). The fastest legitimate f_md change the
 slave acts on in the adaptive goldens runs is 18 N/s (a 4 N press built up in about 0.3 s);
@@ -461,9 +467,11 @@ class SafetyLimits:
     box_hi: Vec3 = (LATERAL_HALF_WIDTH, LATERAL_HALF_WIDTH, ABOVE_SURFACE)
     v_max: float = V_MAX
     model_rate_N_per_s: float = MODEL_RATE_N_PER_S
+    v_contact: float = V_CONTACT
+    """The slave's force-control speed along the normal (m/s), `V_CONTACT`."""
 
     def __post_init__(self) -> None:
-        for name in ("f_limit", "force_rate_N_per_s", "v_max", "model_rate_N_per_s"):
+        for name in ("f_limit", "force_rate_N_per_s", "v_max", "model_rate_N_per_s", "v_contact"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
         lo = _vec("box_lo", self.box_lo)
         hi = _vec("box_hi", self.box_hi)
@@ -496,6 +504,7 @@ class SafetyLimits:
         force_rate_N_per_s: float = FORCE_RATE_N_PER_S,
         v_max: float = V_MAX,
         model_rate_N_per_s: float = MODEL_RATE_N_PER_S,
+        v_contact: float = V_CONTACT,
     ) -> SafetyLimits:
         """The limits for a task pressing at f_target (N) around `centre` (m, world frame;
         the object's surface point the task works at), with the contact normal `normal`.
@@ -528,6 +537,7 @@ class SafetyLimits:
             box_hi=(hi[0], hi[1], hi[2]),
             v_max=v_max,
             model_rate_N_per_s=model_rate_N_per_s,
+            v_contact=v_contact,
         )
 
     def force_command_limit(self) -> ForceCommandLimit:

@@ -101,6 +101,8 @@ class SlaveController:
         self.f_limit = limits.force_command_limit()
         self.workspace = limits.workspace_limit()
         self.workspace.reset(p_s)
+        # in contact, force control presses at most this fast (it releases at full speed)
+        self.fc.v_press = min(self.fc.v_max, limits.v_contact)
 
     def limit_counts(self) -> dict[str, dict[str, int]]:
         out: dict[str, dict[str, int]] = {}

@@ -154,6 +154,9 @@ class LimitsConfig:
     """Slave: the position command moves at most this fast."""
     model_rate_N_per_s: float = 400.0
     """Master: the rendered force changes at most this fast."""
+    v_contact_m_per_s: float = 0.02
+    """Slave: in contact, force control presses at most this fast (it releases at full
+    speed): a faster catch-up after an outage overshoots the commanded force."""
 
     def __post_init__(self) -> None:
         for k in (
@@ -164,10 +167,13 @@ class LimitsConfig:
             "above_m",
             "v_max_m_per_s",
             "model_rate_N_per_s",
+            "v_contact_m_per_s",
         ):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1e6:
                 raise ValueError(f"{k} must be a finite number > 0, got {v!r}")
+        if self.v_contact_m_per_s > self.v_max_m_per_s:
+            raise ValueError("v_contact_m_per_s must be <= v_max_m_per_s")
         if self.v_max_m_per_s > 10.0 or max(self.lateral_m, self.below_m, self.above_m) > 2.0:
             raise ValueError("v_max_m_per_s must be <= 10 and the box sides <= 2 m")
 
@@ -188,6 +194,7 @@ class LimitsConfig:
             force_rate_N_per_s=self.force_rate_N_per_s,
             v_max=self.v_max_m_per_s,
             model_rate_N_per_s=self.model_rate_N_per_s,
+            v_contact=self.v_contact_m_per_s,
         )
 
 

@@ -180,3 +180,29 @@ def test_with_a_pair_key_unauthenticated_messages_never_arrive(pair_factory, tmp
     m = run_to_end(pair)
     assert m["stable"] and m["task_completed"]
     assert slave_f_e(pair).max() < F_BOUND
+
+
+def test_a_killed_master_is_replaced_without_restarting_the_slave(pair_factory):
+    """kill -9 of the master mid-contact: the slave holds, then pairs with the new master
+    (its old one is silent) and the pair carries on; the slave process is the same."""
+    pair = pair_factory(delay_ms=20.0, duration_s=16.0)
+    pair.start_slave()
+    pair.start_master()
+    first = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
+    os.kill(pair.master.pid, signal.SIGKILL)
+    pair.master.wait()
+    time.sleep(0.3)
+    st = pair.status("slave")
+    assert st["holding"] and st["watchdog"]["tripped"]
+    held_f = st["f_e"]
+    slave_pid = pair.slave.pid
+    pair.start_master()
+    second = pair.wait_master_state(lambda s: s["state"] == "running", 30, "running again")
+    assert second["boot"] != first["boot"]
+    pair.wait_master_state(lambda s: s["model_updates"] > 0, 30, "a new contact model")
+    st = pair.status("slave")
+    assert st["pairing"]["peer"] == f"{second['boot']:x}" and pair.slave.pid == slave_pid
+    assert held_f < F_BOUND
+    assert pair.wait_master(60) == 0
+    assert pair.stop("slave") == 0
+    assert slave_f_e(pair).max() < F_BOUND

@@ -1,13 +1,12 @@
 """Outages on a running pair: a one-way cut, a stalled process, bursty loss, a slow link.
 
-Checked from the services' own series: the slave's measured force stays below its force
-limit (the task's 4 N target + 3 N; measured before these limits: 12 N, 8 N, 8.5 N and
-16 N for the faults below), and the handle never jumps. The stricter rule of the safety
-issue, at most 0.5 N above the largest force the operator felt in the preceding 200 ms, is
-computed (`excess_over_felt`) and printed, not asserted: it is not met yet (the force
-controller overshoots when the master's force ramps back up after an outage; see the
-closing note of the safety issue). Both processes run on one machine, so their monotonic
-clocks agree and the two series align by their start times (`t0_ns` in the summaries)."""
+Checked from the services' own series: the slave's measured force is never more than 0.5 N
+above the largest force the operator felt at the handle in the preceding 200 ms (or, while
+the slave holds or after it stalled, than the force when that began), it stays below the
+slave's force limit (the task's 4 N target + 3 N; measured before these limits: 12 N, 8 N,
+8.5 N and 16 N for the faults below), and the run stays stable. Both processes run on one
+machine, so their monotonic clocks agree and the two series align by their start times
+(`t0_ns` in the summaries)."""
 
 from __future__ import annotations
 
@@ -83,6 +82,7 @@ def check(pair: Pair, what: str) -> None:
         f"{what}: slave f_e max {s['f_e'].max():.2f} N, over the felt force by at most "
         f"{excess:.2f} N (rule: {MARGIN_N} N)"
     )
+    assert excess <= MARGIN_N
     assert s["f_e"].max() < F_LIMIT
 
 
@@ -120,10 +120,9 @@ def test_a_two_second_one_way_cut(pair_factory, direction):
     assert m["stable"]
 
 
-# 3 s stalls are left out: on resume the slave measured 6.4-9.2 N (slave stopped) and
-# 8.4 N (master stopped), above its 7 N force limit (the force controller overshoots its
-# limited command when the master's force ramps back up); open in the safety issue.
-@pytest.mark.parametrize("role,stall_s", [("slave", 0.5), ("master", 0.5)])
+@pytest.mark.parametrize(
+    "role,stall_s", [("slave", 0.5), ("slave", 3.0), ("master", 0.5), ("master", 3.0)]
+)
 def test_a_stalled_process(pair_factory, role, stall_s):
     """Measured before, SIGSTOP of the slave: 6.7 N (0.5 s) and 8.0 N (3 s) on resume."""
     pair = start(pair_factory, duration_s=20.0)
