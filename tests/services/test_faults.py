@@ -206,3 +206,28 @@ def test_a_killed_master_is_replaced_without_restarting_the_slave(pair_factory):
     assert pair.wait_master(60) == 0
     assert pair.stop("slave") == 0
     assert slave_f_e(pair).max() < F_BOUND
+
+
+def test_forged_commands_to_a_slave_with_no_master_are_ignored(pair_factory):
+    """Measured before: forged m2s with no master running moved the robot 80 mm sideways
+    and 12.7 mm into the object, then pressed at 61 N. Unpaired, the slave accepts
+    nothing."""
+    pair = pair_factory(delay_ms=0.0)
+    pair.start_slave()
+    session = pair.open_session()
+    pub = session.declare_publisher(f"ammt/{pair.pair}/m2s/state")
+    time.sleep(0.3)
+    before = pair.status("slave")
+    for i in range(1000):
+        pub.put(forged_m2s(12345, i + 1, 61.0, x=0.08))
+        time.sleep(0.001)
+    pub.undeclare()
+    time.sleep(0.3)
+    st = pair.status("slave")
+    assert st["m2s"]["received"] == 0
+    assert st["m2s"]["dropped_around_pairing"] + st["m2s"]["rejected_total"] >= 1000
+    assert st["mode"] == before["mode"] and st["f_e"] < 0.1
+    assert pair.stop("slave") == 0
+    s = np.loadtxt(pair.tmp / "slave1" / "series.csv", delimiter=",", skiprows=1, ndmin=2)
+    x_s = s[:, 1]
+    assert np.ptp(x_s) < 1e-4  # the robot did not move (normal axis, m)

@@ -84,6 +84,11 @@ def check(pair: Pair, what: str) -> None:
     )
     assert excess <= MARGIN_N
     assert s["f_e"].max() < F_LIMIT
+    # the handle: the rendered force changes at most at the model rate limit plus the
+    # watchdog's ramp of the largest force (400 N/s + 20 N / 50 ms), never in a jump
+    m = series(pair.tmp / "master" / "series.csv")
+    rate = np.abs(np.diff(m["f_m"])) / np.maximum(np.diff(m["t_s"]), 1e-4)
+    assert rate.max() <= 400.0 + 20.0 / 0.05
 
 
 def link(pair: Pair, role: str, **settings) -> dict:
