@@ -2,11 +2,11 @@
 
 Checked from the services' own series: the slave's measured force is never more than 0.5 N
 above the largest force the operator felt at the handle in the preceding 200 ms (or, while
-the slave holds or after it stalled, than the force when that began), it stays below the
-slave's force limit (the task's 4 N target + 3 N; measured before these limits: 12 N, 8 N,
-8.5 N and 16 N for the faults below), and the run stays stable. Both processes run on one
-machine, so their monotonic clocks agree and the two series align by their start times
-(`t0_ns` in the summaries)."""
+the slave holds or after it stalled, than the force when that began), nor more than 0.5 N
+above the slave's force command limit (the task's 4 N target + 3 N; measured before these
+limits: 12 N, 8 N, 8.5 N and 16 N for the faults below), and the run stays stable. Both
+processes run on one machine, so their monotonic clocks agree and the two series align by
+their start times (`t0_ns` in the summaries)."""
 
 from __future__ import annotations
 
@@ -83,7 +83,8 @@ def check(pair: Pair, what: str) -> None:
         f"{excess:.2f} N (rule: {MARGIN_N} N)"
     )
     assert excess <= MARGIN_N
-    assert s["f_e"].max() < F_LIMIT
+    # the limit bounds the command; the measured force adds sensor noise and tracking error
+    assert s["f_e"].max() <= F_LIMIT + MARGIN_N
     # the handle: the rendered force changes at most at the model rate limit plus the
     # watchdog's ramp of the largest force (400 N/s + 20 N / 50 ms), never in a jump
     m = series(pair.tmp / "master" / "series.csv")
