@@ -64,8 +64,17 @@ class Endpoint:
     def refuse_if_running(self, role: str) -> None:
         """A second process of this role for the same pair is refused at start: one line,
         before it touches anything. (Its own liveliness token is one of the answers.)"""
-        replies = self.session.liveliness().get(self.keys.alive(role), timeout=0.5)
-        if sum(r.ok is not None for r in replies) > 1:
+
+        def others() -> int:
+            replies = self.session.liveliness().get(self.keys.alive(role), timeout=0.3)
+            return sum(r.ok is not None for r in replies) - 1
+
+        # the peers' tokens reach a new session within a few hundred ms: ask twice
+        n = others()
+        if n < 1:
+            time.sleep(0.3)
+            n = others()
+        if n >= 1:
             raise TransportError(
                 f"another {role} is already running on {self.keys.root}: refusing to start a "
                 f"second one (stop it, or use another --pair)"

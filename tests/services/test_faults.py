@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -231,3 +233,77 @@ def test_forged_commands_to_a_slave_with_no_master_are_ignored(pair_factory):
     s = np.loadtxt(pair.tmp / "slave1" / "series.csv", delimiter=",", skiprows=1, ndmin=2)
     x_s = s[:, 1]
     assert np.ptp(x_s) < 1e-4  # the robot did not move (normal axis, m)
+
+
+def test_a_second_slave_is_refused_and_a_replayed_slave_log_is_ignored(pair_factory, tmp_path):
+    """Measured before: a second slave joining a running pair was accepted (a 3.94 N step
+    per tick at the handle), and `ammt replay` of an old slave log into a live master was
+    accepted as a new slave. Now the second slave never pairs (it is refused at start when
+    it sees the first one's liveliness token, else it runs unpaired) and the replayed
+    incarnation is rejected."""
+    old = pair_factory(delay_ms=0.0, duration_s=6.0)
+    old.start_slave()
+    old.start_master()
+    assert old.wait_master(60) == 0
+    assert old.stop("slave") == 0
+    old_log = old.tmp / "slave1.mcap"
+
+    pair = pair_factory(delay_ms=20.0, duration_s=16.0)
+    pair.start_slave()
+    pair.start_master()
+    pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
+    # a second slave for the same pair, connected to the first one
+    second = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bridge.cli",
+            "slave",
+            "--pair",
+            pair.pair,
+            "--connect",
+            pair.endpoint,
+            "--no-log",
+            "--duration",
+            "5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    # refused at start where it sees the first slave's token; in this peer topology it may
+    # not, and then it runs unpaired: it acts on nothing and the master keeps its slave
+    assert "Traceback" not in second.stderr and "paired with master" not in second.stderr
+    assert (second.returncode == 1 and "another slave is already running" in second.stderr) or (
+        second.returncode == 0 and "unpaired" in second.stderr
+    ), second.stderr
+    assert pair.status("master")["pairing"]["peer"] == f"{pair.status('slave')['boot']:x}"
+    # the old run's slave log, republished into this pair
+    rp = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bridge.cli",
+            "replay",
+            str(old_log),
+            "--pair",
+            pair.pair,
+            "--connect",
+            pair.endpoint,
+            "--topics",
+            "/s2m/state",
+            "--end",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    assert rp.returncode == 0, rp.stderr
+    st = pair.status("master")
+    assert st["s2m"]["rejected"].get("foreign", 0) > 100, st["s2m"]
+    m = run_to_end(pair)
+    assert m["stable"] and m["task_completed"] and m["max_force_jump_N"] < 1e-9
+    assert slave_f_e(pair).max() < F_BOUND
