@@ -130,8 +130,7 @@ class PairingConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.key_file, str):
             raise ValueError("key_file must be a path (a string)")
-        if not 1.0 <= self.max_age_ms <= 60_000.0:
-            raise ValueError(f"max_age_ms must be in [1, 60000], got {self.max_age_ms}")
+        check_number("max_age_ms", self.max_age_ms, 1.0, 60_000.0, unit="ms")
 
 
 @dataclass
@@ -169,9 +168,7 @@ class LimitsConfig:
             "model_rate_N_per_s",
             "v_contact_m_per_s",
         ):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1e6:
-                raise ValueError(f"{k} must be a finite number > 0, got {v!r}")
+            check_number(k, getattr(self, k), 0.0, 1e6, lo_open=True, hi_open=True)
         if self.v_contact_m_per_s > self.v_max_m_per_s:
             raise ValueError("v_contact_m_per_s must be <= v_max_m_per_s")
         if self.v_max_m_per_s > 10.0 or max(self.lateral_m, self.below_m, self.above_m) > 2.0:

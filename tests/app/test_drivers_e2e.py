@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from bridge.app.demo import free_port
+
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 pytestmark = pytest.mark.slow  # every test here starts other processes
@@ -98,7 +100,7 @@ def test_fri_controller_that_never_answers_is_one_line():
         "--no-log",
         "--insecure",
         "--listen",
-        "tcp/127.0.0.1:7469",
+        f"tcp/127.0.0.1:{free_port()}",
     )
     assert p.returncode == 1
     assert "no FRI controller message on 127.0.0.1:30200 within 2 s" in p.stderr
@@ -108,7 +110,15 @@ def test_fri_controller_that_never_answers_is_one_line():
 def test_mismatched_sim_and_real_drivers_are_refused(tmp_path):
     cfg = tmp_path / "s.toml"
     cfg.write_text('[robot]\ndriver = "fri"\n')
-    p = cli("slave", "-c", str(cfg), "--no-log", "--insecure", "--listen", "tcp/127.0.0.1:7468")
+    p = cli(
+        "slave",
+        "-c",
+        str(cfg),
+        "--no-log",
+        "--insecure",
+        "--listen",
+        f"tcp/127.0.0.1:{free_port()}",
+    )
     assert p.returncode == 1 and "simulated sensor" in p.stderr
     cfg.write_text('[robot]\ndriver = "fri"\nspeed = 3\n')
     p = cli("slave", "-c", str(cfg), "--no-log", "--insecure")
