@@ -13,7 +13,8 @@ receiver can count rejects and carry on.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+import operator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import ClassVar, Protocol, TypeAlias, TypeVar
 
@@ -119,6 +120,8 @@ def _float(name: str, lo: float, hi: float, v: object) -> float:
 
 
 def _check(name: str, kind: str, lo: float, hi: float, v: object) -> object:
+    """One field's value checked and normalised (vec3: a tuple; int as float where a float
+    is due), else `WireError`."""
     if kind == "float":
         return _float(name, lo, hi, v)
     if kind == "int":
@@ -137,6 +140,48 @@ def _check(name: str, kind: str, lo: float, hi: float, v: object) -> object:
     return (_float(name, lo, hi, v[0]), _float(name, lo, hi, v[1]), _float(name, lo, hi, v[2]))
 
 
+def _fast_validator(
+    spec: tuple[tuple[str, str, float, float], ...],
+) -> Callable[..., tuple[object, ...] | None]:
+    """A function of a message's field values (positionally, in `spec` order) that returns
+    them checked and normalised when every one is well-formed (floats already floats, each
+    within its range, vectors of three), else None, and the caller takes the field-by-field
+    path (`_check`), which names what is wrong. It is generated from `spec` as one
+    expression: this runs for every message received, and a call per field costs more than
+    the checks themselves. `tests/wire` holds it equal to `_check` on arbitrary values."""
+    conds: list[str] = []
+    outs: list[str] = []
+    for i, (_, kind, lo, hi) in enumerate(spec):
+        v = f"v{i}"
+        rng = f"{lo!r} <= {{x}} <= {hi!r}"
+        if kind == "float":
+            conds.append(f"type({v}) is float and {rng.format(x=v)}")
+            outs.append(v)
+        elif kind == "int":
+            conds.append(f"type({v}) is int and {rng.format(x=v)}")
+            outs.append(v)
+        elif kind == "bool":
+            conds.append(f"type({v}) is bool")
+            outs.append(v)
+        else:  # vec3
+            parts = [f"{v}[{j}]" for j in range(3)]
+            conds.append(
+                f"type({v}) is list and len({v}) == 3 and "
+                + " and ".join(f"type({p}) is float and {rng.format(x=p)}" for p in parts)
+            )
+            outs.append(f"({', '.join(parts)})")
+    args = ", ".join(f"v{i}" for i in range(len(spec)))
+    src = (
+        f"def validate({args}):\n"
+        f"    if {' and '.join(f'({c})' for c in conds)}:\n"
+        f"        return ({', '.join(outs)},)\n"
+        "    return None\n"
+    )
+    scope: dict[str, object] = {}
+    exec(src, scope)  # noqa: S102 - source built above from our own SPEC, no input in it
+    return scope["validate"]  # type: ignore[return-value]
+
+
 W = TypeVar("W", bound="_Wire")
 
 
@@ -146,10 +191,22 @@ class _Wire:
     # Made by @dataclass(slots=True) on each message class; annotated only, so _Wire itself
     # still has no __slots__.
     __slots__: ClassVar[tuple[str, ...]]
+    _VALIDATE: ClassVar[Callable[..., tuple[object, ...] | None]]
+    """`_fast_validator(SPEC)`, made with the class."""
+    _VALUES: ClassVar[Callable[[object], tuple[object, ...]]]
+    """The SPEC fields' values of an instance, in order."""
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        spec = cls.__dict__.get("SPEC")
+        if spec is not None:
+            cls._VALIDATE = _fast_validator(spec)
+            cls._VALUES = operator.attrgetter(*(f[0] for f in spec))
 
     def to_wire(self) -> bytes:
-        fields = [getattr(self, n) for n in self.__slots__]
-        packed: bytes = msgpack.packb((SCHEMA_VERSION, self.TAG, *fields), use_bin_type=True)
+        packed: bytes = msgpack.packb(
+            (SCHEMA_VERSION, self.TAG, *type(self)._VALUES(self)), use_bin_type=True
+        )
         return packed
 
     @classmethod
@@ -175,8 +232,11 @@ class _Wire:
             raise WireError("version", f"schema version {obj[0]!r}, expected {SCHEMA_VERSION}")
         if obj[1] != cls.TAG or type(obj[1]) is not int:
             raise WireError("shape", f"tag {obj[1]!r} is not {cls.__name__}")
-        fields = zip(cls.SPEC, obj[2:], strict=True)
-        return cls(*(_check(n, k, lo, hi, v) for (n, k, lo, hi), v in fields))
+        values = cls._VALIDATE(*obj[2:])
+        if values is None:
+            fields = zip(cls.SPEC, obj[2:], strict=True)
+            return cls(*(_check(n, k, lo, hi, v) for (n, k, lo, hi), v in fields))
+        return cls(*values)
 
 
 @dataclass(slots=True)
