@@ -11,6 +11,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Collection
 from pathlib import Path
 
 from bridge.logs.session import WIRE_TOPICS, SessionLog
@@ -26,7 +27,10 @@ def record(
     stop: threading.Event,
     duration_s: float = 0.0,
     quiet: bool = False,
+    topics: Collection[str] | None = None,
 ) -> dict:
+    """Record until `stop` (or `duration_s`); `topics` (e.g. {"/s2m/state"}): only those,
+    else every key under ammt/<pair>/. Returns the message count per topic."""
     session = open_session(tc)  # first: a transport error leaves no half-written file
     rec = Recorder(out)
     rec.metadata(
@@ -48,6 +52,8 @@ def record(
         now = time.monotonic_ns()
         key = str(sample.key_expr)
         topic = "/" + key[len(prefix) :] if key.startswith(prefix) else "/" + key
+        if topics is not None and topic not in topics:
+            return
         data = sample.payload.to_bytes()
         with lock:  # the main thread sums the counts for the progress line
             counts[topic] = counts.get(topic, 0) + 1

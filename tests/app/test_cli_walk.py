@@ -36,6 +36,16 @@ COMMANDS = {" ".join(path): p for path, p in walk(build_parser(), [])}
 NOT_MCAP = "not-mcap.mcap"
 """A text file named like a log (made by the `tmp` fixture)."""
 
+DEMO_FILES = {
+    "demo.toml": '[link]\ndelay_ms = 20\n[master]\nrate_hz = 2000\n[sim]\nenv = "linear"\n'
+    '[control]\nscheme = "mmt"\n[slave]\nrate_hz = 400\n',
+    "demo-badkey.toml": "[link]\ndelay_mss = 20\n",
+    "demo-badtable.toml": "[bogus]\nx = 1\n",
+    "demo-badvalue.toml": "[sim]\nseed = -4\n",
+    "demo-security.toml": '[security]\nca = "ca.pem"\n',
+}
+"""`ammt demo -c` files (made by the `tmp` fixture): one good, the others each wrong once."""
+
 BASE = {
     "sim": ["--no-plot"],
     "experiment contact": ["--no-plot"],
@@ -46,11 +56,11 @@ BASE = {
     "key": ["-o", "pair.key"],
     "router": [],
     "log info": [NOT_MCAP],
-    "log recover": [NOT_MCAP, "-o", "fixed.mcap"],
-    "log export": [NOT_MCAP, "-o", "export.mcap"],
-    "record": ["-o", "rec.mcap"],
+    "log recover": [NOT_MCAP],
+    "log export": [NOT_MCAP],
+    "record": [],
     "replay": [NOT_MCAP],
-    "report": [NOT_MCAP, "-o", "report"],
+    "report": [NOT_MCAP],
     "devices check": ["-c", "nope.toml"],
     "standins": ["-c", str(REPO / "configs" / "slave-sim-fri.toml")],
     "demo": [],
@@ -74,6 +84,8 @@ def tmp(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / NOT_MCAP).write_text("this is not an MCAP file\n")
     (tmp_path / "not.toml").write_text("this is = not [toml\n")
+    for name, text in DEMO_FILES.items():
+        (tmp_path / name).write_text(text)
     from bridge.app import demo
     from bridge.app.cli import services, sim
 
@@ -182,10 +194,15 @@ GOOD = [
     ["sim", "--env", "hunt-crossley", "--task", "slide"],
     ["experiment", "contact", "--schemes", "adaptive,mmt", "--delays", "0,50"],
     ["experiment", "contact", "--schemes", "adaptive", "mmt"],
+    ["experiment", "contact", "--delays", "0", "50", "-o", "c"],
+    ["master", "--no-log", "-o", "m"],
+    ["slave", "--no-log", "--output", "s"],
     ["master", "--no-log", "--rate-hz", "2000", "--wait-peer", "1"],
     ["slave", "--no-log", "--env", "linear", "--rate-hz", "450"],
     ["demo", "--rate-hz", "2000", "--env", "linear", "--delay-ms", "0"],
     ["demo", "--master-rate", "2000", "-o", "out"],
+    ["demo", "-c", "demo.toml"],
+    ["demo", "--config", "demo.toml", "--delay-ms", "0", "-o", "out"],
 ]
 
 
@@ -208,6 +225,8 @@ BAD = [
     (["experiment", "contact", "--schemes", "adaptive,bogus"], "--schemes"),
     (["experiment", "contact", "--delays", "0,x"], "--delays"),
     (["experiment", "contact", "--delays", "0,-5"], "--delays"),
+    (["experiment", "contact", "--delays", "0", "nan"], "--delays"),
+    (["experiment", "contact", "--delays", ","], "--delays"),
     (["master", "-c", "nope.toml"], "nope.toml"),
     (["slave", "-c", "not.toml"], "not.toml"),
     (["master", "--rate-hz", "10000"], "--rate-hz"),
@@ -218,6 +237,16 @@ BAD = [
     (["demo", "--master-config", "nope.toml"], "--master-config"),
     (["demo", "--slave-config", "not.toml"], "not.toml"),
     (["demo", "--env", "nope"], "--env"),
+    (["demo", "-c", "nope.toml"], "-c/--config"),
+    (["demo", "-c", "not.toml"], "not.toml"),
+    (["demo", "-c", "demo-badkey.toml"], "delay_mss"),
+    (["demo", "-c", "demo-badtable.toml"], "bogus"),
+    (["demo", "-c", "demo-badvalue.toml"], "seed"),
+    (["demo", "-c", "demo-security.toml"], "--secure"),
+    (["demo", "-c", "demo.toml", "--master-config", "demo.toml"], "--master-config"),
+    (["demo", "-c", "demo.toml", "--rate-hz", "9000"], "--rate-hz"),
+    (["record", "--topics", "/s2m/bogus"], "/m2s/state /s2m/state /s2m/telemetry"),
+    (["record", "--topics", "/m2s/state", "s2m/state"], "s2m/state"),
     (["link", "slave", "--pair", "X", "bogus=1"], "bogus"),
     (["link", "slave", "--pair", "X", "--timeout", "0.1", "delay_ms=-5"], "delay_ms"),
     (["devices", "check", "-c", "nope.toml"], "nope.toml"),
@@ -254,9 +283,13 @@ def test_link_settings_after_options(tmp, capsys, monkeypatch):
 FILE_COMMANDS = [
     ["log", "info"],
     ["log", "recover", "-o", "fixed.mcap"],
+    ["log", "recover"],
     ["log", "export", "-o", "export.mcap"],
+    ["log", "export"],
     ["report", "-o", "report"],
+    ["report"],
     ["replay", "--resim"],
+    ["replay"],
 ]
 
 
@@ -295,3 +328,75 @@ def test_not_an_mcap_file(cmd, tmp):
     assert "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert snapshot(tmp) == before, argv
+
+
+def test_demo_config_file_sets_both_services(tmp, capsys, monkeypatch):
+    """`ammt demo -c FILE`: the shared tables reach both services, each role's own table
+    its service; the file's values replace the demo's defaults and a flag replaces the
+    file's (run_demo's parameters and the two configs it is given, checked as loaded)."""
+    from bridge.app import demo, registry
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+
+    seen: dict = {}
+
+    def fake_run_demo(out, **kw):
+        seen.update(kw, out=out)
+        seen["master"] = registry.load_config(MasterServiceConfig, kw["master_config"])
+        seen["slave"] = registry.load_config(SlaveServiceConfig, kw["slave_config"])
+        return 0, {}
+
+    monkeypatch.setattr(demo, "run_demo", fake_run_demo)
+    rc, err = run(["demo", "-c", "demo.toml", "--seed", "3", "-o", "out", "--json"], capsys)
+    assert rc == 0, err
+    assert seen["delay_ms"] == 20 and seen["scheme"] == "mmt" and seen["master_rate_hz"] == 2000
+    assert seen["seed"] == 3  # the flag
+    assert "task" not in seen and "duration_s" not in seen  # run_demo's defaults
+    m, s = seen["master"], seen["slave"]
+    assert m.link.delay_ms == s.link.delay_ms == 20
+    assert m.control.scheme.value == s.control.scheme.value == "mmt"
+    assert s.sim.env == "linear" and m.master.rate_hz == 2000 and s.slave.rate_hz == 400
+    assert Path(seen["master_config"]).resolve().parent == tmp / "out"
+
+
+def test_record_default_output_is_unique_and_printed(tmp, capsys, monkeypatch):
+    """`ammt record` without -o: a new runs/record-<pair>-<time>-<pid>.mcap, named on stderr;
+    --topics (space-separated) reaches the recorder as a set."""
+    from bridge.logs import bus_record
+
+    seen: list = []
+
+    def fake_record(pair, out, tc, stop, duration_s=0.0, quiet=False, topics=None):
+        seen.append((out, topics))
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_bytes(b"x")
+        return {}
+
+    monkeypatch.setattr(bus_record, "record", fake_record)
+    for _ in range(2):
+        rc, err = run(["record", "--topics", "/m2s/state", "/s2m/state"], capsys)
+        assert rc == 0, err
+        assert f"ammt: output in {seen[-1][0]}" in err
+    (a, topics), (b, _) = seen
+    assert a != b and a.parent == b.parent == Path("runs")
+    assert a.name.startswith("record-demo-") and a.suffix == ".mcap"
+    assert topics == {"/m2s/state", "/s2m/state"}
+
+
+def test_report_of_a_log_without_master_ticks_is_one_line(tmp, capsys):
+    """A complete MCAP log with no /master/tick channel (a slave's): `ammt report` refuses
+    it in one line, exit 2, before naming or making an output directory."""
+    from mcap.writer import Writer
+
+    log = tmp / "slave.mcap"
+    with open(log, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("tick", "jsonschema", b"{}")
+        cid = w.register_channel("/slave/tick", "json", sid, {"role": "slave"})
+        w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
+        w.finish()
+    before = snapshot(tmp)
+    argv = ["report", str(log)]
+    rc, err = run(argv, capsys)
+    assert_refused(argv, rc, err, before, tmp)
+    assert "/master/tick" in err and "slave log" in err, err

@@ -148,3 +148,33 @@ def test_output_helpers_take_str_paths(tmp_path):
     write_summary(r, str(tmp_path / "s.json"))
     assert (tmp_path / "run.mcap").stat().st_size > 0
     assert json.loads((tmp_path / "s.json").read_text())["env"] == "quadratic"
+
+
+def test_log_commands_default_outputs(tmp_path, monkeypatch, capsys):
+    """report, log recover and log export without -o: report a new runs/report-... each
+    time, recover and export a new file beside the input each time (the input untouched);
+    each path on stderr."""
+    from bridge.sim import simulate
+
+    monkeypatch.chdir(tmp_path)
+    log = tmp_path / "run.mcap"
+    simulate(SimConfig(duration_s=1.0), log_path=log)
+    size = log.stat().st_size
+    for argv, pattern in (
+        (["report", str(log)], "runs/report-*"),
+        (["log", "recover", str(log)], "run.recovered-*.mcap"),
+        (["log", "export", str(log)], "run.foxglove-*.mcap"),
+    ):
+        made = []
+        for _ in range(2):  # twice, likely within the same second: two outputs
+            assert cli.main(argv) == 0, argv
+            err = capsys.readouterr().err
+            line = next(ln for ln in err.splitlines() if ln.startswith("ammt: output in "))
+            made.append(Path(line.removeprefix("ammt: output in ")))
+        assert made[0] != made[1], argv
+        assert sorted(tmp_path.glob(pattern)) == sorted(tmp_path / p for p in made), argv
+        for p in made:
+            assert (tmp_path / p).exists() and (
+                (tmp_path / p / "index.html").is_file() or (tmp_path / p).stat().st_size > 0
+            ), p
+    assert log.stat().st_size == size

@@ -92,7 +92,15 @@ def add_parsers(sub: Subparsers) -> None:
         "[security] table of each role's config. Refuses to overwrite files without "
         "--force.",
     )
-    ci.add_argument("--out", required=True, metavar="DIR", help="directory to write to")
+    ci.add_argument(
+        "-o",
+        "--output",
+        "--out",
+        dest="out",
+        required=True,
+        metavar="DIR",
+        help="directory to write to (no default: it holds private keys); --out is an alias",
+    )
     ci.add_argument("--pair", default="demo", help="pair name (default demo)")
     ci.add_argument(
         "--host",

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 def default_out(kind: str) -> Path:
     """The default output directory of a run: runs/<kind>-<time>-<pid> (not created; see
     `output_dir`, which makes it unique among runs started in the same second)."""
-    return Path("runs") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    return Path("runs") / f"{kind}-{stamp()}-{os.getpid()}"
 
 
 def make_unique_dir(base: Path) -> Path:
@@ -67,6 +67,32 @@ def output_dir(kind: str, given: str | os.PathLike[str] | None) -> Iterator[Path
                 with contextlib.suppress(OSError):
                     d.rmdir()
         raise
+
+
+def unique_file(base: Path) -> Path:
+    """`base`, or `base-2`, `base-3`, ... (before the suffix) the first that does not
+    exist: a default output file is never one that is there already. Not created; the pid
+    or time in the default names keeps two processes apart."""
+    n = 1
+    while True:
+        path = base if n == 1 else base.with_name(f"{base.stem}-{n}{base.suffix}")
+        if not path.exists():
+            return path
+        n += 1
+
+
+def output_file(given: str | os.PathLike[str] | None, default: Path) -> Path:
+    """The output file of a command: `given` (-o/--output), else `unique_file(default)`
+    (nothing is created here: whoever writes it makes its directory, so a command that
+    fails first leaves nothing behind); printed on stderr ("ammt: output in FILE")."""
+    path = Path(given) if given else unique_file(default)
+    print(f"ammt: output in {path}", file=sys.stderr, flush=True)
+    return path
+
+
+def stamp() -> str:
+    """The time part of default output names: <date>-<time>, local time."""
+    return time.strftime("%Y%m%d-%H%M%S")
 
 
 def remove_if_empty(path: Path) -> None:

@@ -4,13 +4,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from bridge.app.cli.common import add_zenoh_args, finite_float
+from bridge.app.cli.common import (
+    add_zenoh_args,
+    comma_list,
+    finite_float,
+    output_dir,
+    output_file,
+    stamp,
+)
 from bridge.wire.config import ConfigError
 
 if TYPE_CHECKING:
@@ -30,6 +38,20 @@ def cmd_log(args: argparse.Namespace) -> int:
         raise ConfigError(f"no such file: {path}")
     if path.is_dir():
         raise ConfigError(f"{path}: is a directory, not an MCAP file")
+    try:
+        check_mcap(path)
+    except NotMcapError as e:
+        raise ConfigError(str(e)) from None
+    if args.log_command in ("recover", "export"):
+        kind = "recovered" if args.log_command == "recover" else "foxglove"
+        if args.output and logtools.same_file(path, args.output):
+            raise ConfigError(
+                f"-o {args.output} is the input file itself: refusing to overwrite it"
+            )
+        # the default: beside the input, named for it and the time, never an existing file
+        args.output = output_file(
+            args.output, path.with_name(f"{path.stem}.{kind}-{stamp()}{path.suffix or '.mcap'}")
+        )
     if args.log_command == "recover":
         try:
             r = logtools.recover(path, args.output, progress=True)
@@ -49,10 +71,6 @@ def cmd_log(args: argparse.Namespace) -> int:
             f"{args.output}" + (f" ({'; '.join(notes)})" if notes else "")
         )
         return 0
-    try:
-        check_mcap(path)
-    except NotMcapError as e:
-        raise ConfigError(str(e)) from None
     if args.log_command == "info":
         d = logtools.info(path)
         print(json.dumps(d, indent=2) if args.json else logtools.format_info(d))
@@ -67,13 +85,32 @@ def cmd_log(args: argparse.Namespace) -> int:
 def cmd_record(args: argparse.Namespace) -> int:
     from bridge.app.cli.services import tool_transport
     from bridge.logs.bus_record import record
+    from bridge.logs.session import WIRE_TOPICS
     from bridge.net.transport import TransportError
     from bridge.services.common import stop_on_signals
 
+    topics = comma_list(args.topics)
+    if topics is not None:
+        bad = [t for t in topics if t not in WIRE_TOPICS]
+        if bad or not topics:
+            raise ConfigError(
+                f"argument --topics: unknown topic {', '.join(bad) or '(none given)'}; "
+                f"choices: {' '.join(WIRE_TOPICS)}"
+            )
     tc = tool_transport(args, args.pair)
     stop = stop_on_signals()
+    args.output = output_file(
+        args.output, Path("runs") / f"record-{args.pair}-{stamp()}-{os.getpid()}.mcap"
+    )
     try:
-        counts = record(args.pair, Path(args.output), tc, stop, duration_s=args.duration or 0)
+        counts = record(
+            args.pair,
+            Path(args.output),
+            tc,
+            stop,
+            duration_s=args.duration or 0,
+            topics=set(topics) if topics is not None else None,
+        )
     except TransportError as e:
         print(f"ammt record: {e}", file=sys.stderr)
         return 1
@@ -187,6 +224,32 @@ def cmd_replay(args: argparse.Namespace) -> int:
         session.close()
 
 
+def _wait_paired(stand_in, timeout_s: float, stop) -> bool:
+    """`stand_in.wait_paired`, with a bar of the seconds waited on a terminal's stderr
+    after 2 s (a master may take a while to start)."""
+    from tqdm import tqdm
+
+    t0 = time.monotonic()
+    with tqdm(
+        total=round(timeout_s),
+        desc="waiting for a master",
+        unit="s",
+        delay=2.0,
+        file=sys.stderr,
+        disable=not sys.stderr.isatty(),
+        leave=False,
+        bar_format="{desc}: {bar} {n:.0f}/{total:.0f} s",
+    ) as bar:
+        while True:
+            left = timeout_s - (time.monotonic() - t0)
+            if stand_in.wait_paired(min(0.5, max(left, 0.0)), stop):
+                return True
+            bar.n = min(time.monotonic() - t0, timeout_s)
+            bar.refresh()
+            if stop.is_set() or left <= 0:
+                return False
+
+
 def _republish(args, session, sel, pair: str, stand_in, stop) -> int:
     """Replay `sel` (as the slave when `stand_in` is an `AsSlave`), with a progress bar on
     a terminal's stderr after 2 s."""
@@ -201,14 +264,28 @@ def _republish(args, session, sel, pair: str, stand_in, stop) -> int:
             f"{args.wait_peer:g} s for a master to pair",
             file=sys.stderr,
         )
-        if not stand_in.wait_paired(args.wait_peer, stop):
+        if not _wait_paired(stand_in, args.wait_peer, stop):
             if stop.is_set():
                 return 0
             why = stand_in.refused
-            raise ConfigError(
-                f"--as-slave: no master paired within {args.wait_peer:g} s"
-                + (f" (refused: {why})" if why else " (is `ammt master` running on this pair?)")
-            )
+            if why.get("mac"):
+                hint = f" (refused {why['mac']} pairing requests whose MAC does not match: " + (
+                    "give --key the pair's key file, the master's [pairing] key_file)"
+                    if args.key
+                    else "the master has a pair key; give it with --key FILE)"
+                )
+            elif why.get("undecodable") and not args.key:  # a keyed master's are signed
+                hint = (
+                    f" (refused {why['undecodable']} pairing requests it cannot decode: a "
+                    "master with a pair key signs them; give the key with --key FILE)"
+                )
+            elif why:
+                hint = " (refused: " + ", ".join(f"{n} {k}" for k, n in why.items()) + ")"
+            else:
+                hint = f" (is `ammt master --pair {pair}` running and connected here?" + (
+                    ")" if args.pair else f" {pair} is the log's pair; --pair NAME for another)"
+                )
+            raise ConfigError(f"--as-slave: no master paired within {args.wait_peer:g} s{hint}")
         print(f"paired with master {stand_in.masters[-1]:x}", file=sys.stderr)
         transform = stand_in.restamp
     topics = sorted({m.topic for m in sel})
@@ -241,16 +318,47 @@ def _republish(args, session, sel, pair: str, stand_in, stop) -> int:
     return 0
 
 
+def _report_needs_master_ticks(path: Path) -> None:
+    """A complete log without a /master/tick channel (a slave's, a recording's) cannot make
+    a report: refused from its summary section, before an output directory is named or
+    made (one line, nothing written). A log without a summary is left to the report."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # a cut-off or damaged file: the report reads what it can
+        return
+    if summary is None or not summary.channels:
+        return
+    topics = {c.topic for c in summary.channels.values()}
+    if not any(t.startswith("/master/tick") for t in topics):
+        roles = sorted({c.metadata.get("role", "?") for c in summary.channels.values()})
+        raise ConfigError(
+            f"{path}: no /master/tick channel (a {'/'.join(roles)} log; the report needs a "
+            "master's or the simulator's)"
+        )
+
+
 def cmd_report(args: argparse.Namespace) -> int:
+    from bridge.logs.reader import NotMcapError, check_mcap
     from bridge.logs.report import make_report
 
     path = Path(args.file)
     if not path.exists():
         raise ConfigError(f"no such file: {path}")
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory, not an MCAP file")
     try:
-        page = make_report(path, args.output)
-    except ValueError as e:
+        check_mcap(path)
+    except NotMcapError as e:
         raise ConfigError(str(e)) from None
+    _report_needs_master_ticks(path)
+    with output_dir("report", args.output) as out:
+        try:
+            page = make_report(path, out)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     print(f"wrote {page} and the PNGs and metrics.json beside it")
     return 0
 
@@ -281,7 +389,13 @@ def add_parsers(sub: Subparsers) -> None:
         "a file that is not MCAP and an output that is the input.",
     )
     r.add_argument("file", help="the damaged MCAP log")
-    r.add_argument("-o", "--output", required=True, help="the new MCAP file (not the input)")
+    r.add_argument(
+        "-o",
+        "--output",
+        metavar="FILE",
+        help="the new MCAP file, not the input (default FILE's name with .recovered-<date>-"
+        "<time> beside it, printed on stderr)",
+    )
     e = lsub.add_parser(
         "export",
         help="JSON channels for Foxglove",
@@ -302,7 +416,13 @@ def add_parsers(sub: Subparsers) -> None:
         help="same as --format foxglove",
     )
     e.add_argument("file", help="the MCAP log")
-    e.add_argument("-o", "--output", required=True, help="the new MCAP file")
+    e.add_argument(
+        "-o",
+        "--output",
+        metavar="FILE",
+        help="the new MCAP file, not the input (default FILE's name with .foxglove-<date>-"
+        "<time> beside it, printed on stderr)",
+    )
     for q in (i, r, e):
         q.set_defaults(func=cmd_log)
 
@@ -315,7 +435,21 @@ def add_parsers(sub: Subparsers) -> None:
         "(`ammt router`); with --listen it is a peer listening there instead.",
     )
     rc.add_argument("--pair", default="demo", help="the pair to record (default demo)")
-    rc.add_argument("-o", "--output", required=True, help="the MCAP file to write")
+    rc.add_argument(
+        "-o",
+        "--output",
+        metavar="FILE",
+        help="the MCAP file to write (default a new runs/record-<pair>-<date>-<time>-<pid>"
+        "[-n].mcap, printed on stderr)",
+    )
+    rc.add_argument(
+        "--topics",
+        nargs="+",
+        metavar="TOPIC",
+        help="record only these topics, space-separated as with ros2 bag record "
+        "(--topics /m2s/state /s2m/state; default all): /m2s/state, /s2m/state, "
+        "/s2m/telemetry",
+    )
     add_zenoh_args(
         rc, "the slave's or a router's Zenoh endpoint (default tcp/127.0.0.1:7447; client mode)"
     )
@@ -406,5 +540,11 @@ def add_parsers(sub: Subparsers) -> None:
         "and one self-contained index.html.",
     )
     rep.add_argument("file", help="the MCAP log")
-    rep.add_argument("-o", "--output", required=True, help="the directory to write")
+    rep.add_argument(
+        "-o",
+        "--output",
+        metavar="DIR",
+        help="the directory to write (default a new runs/report-<date>-<time>-<pid>[-n], "
+        "printed on stderr)",
+    )
     rep.set_defaults(func=cmd_report)

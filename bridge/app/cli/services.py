@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import inspect
 import json
 import sys
@@ -139,10 +140,16 @@ def cmd_service(args: argparse.Namespace) -> int:
     ctx = registry.sim_context(cfg)
     service: MasterService | SlaveService
     if role == "master":
-        service = MasterService(cfg, lambda: registry.make_haptic(cfg.device, ctx), out, log_path)
+        # a partial, not a lambda: the servo process is spawned with it (pickled)
+        service = MasterService(
+            cfg, functools.partial(registry.make_haptic, cfg.device, ctx), out, log_path
+        )
     else:
         service = SlaveService(
-            cfg, lambda: registry.make_robot_and_sensor(cfg.robot, cfg.sensor, ctx), out, log_path
+            cfg,
+            functools.partial(registry.make_robot_and_sensor, cfg.robot, cfg.sensor, ctx),
+            out,
+            log_path,
         )
     if log_path is not None:
         log.info("recording to %s", log_path)
@@ -186,38 +193,158 @@ DEMO_FLAGS = {
 `run_demo` parameter it sets, the flag (errors name the one typed: `--master-rate` is an
 alias of `--rate-hz`). `--env` reaches the slave only (see `cmd_demo`)."""
 
+DEMO_SHARED_TABLES = ("transport", "link", "control", "sim", "watchdog", "pairing", "limits")
+"""`ammt demo -c FILE`: the tables both services read from the one file; the others go to
+the one service that has them ([master], [device], [subject]: the master; [slave], [robot],
+[sensor], [standins]: the slave)."""
+
+DEMO_FILE_KEYS = {
+    "scheme": ("control", "scheme"),
+    "delay_ms": ("link", "delay_ms"),
+    "task": ("sim", "task"),
+    "duration_s": ("master", "duration_s"),
+    "seed": ("sim", "seed"),
+    "master_rate_hz": ("master", "rate_hz"),
+}
+"""The `run_demo` parameters a `-c` file sets when their flag is not given (the demo passes
+them to both services as flags, so the file's value is read out here): table and key."""
+
+
+def split_demo_config(path: str) -> dict[str, dict[str, Any]]:
+    """`ammt demo -c FILE` as the two services' config documents, {"master": doc, "slave":
+    doc}: the shared tables (`DEMO_SHARED_TABLES`) to both, each role's own tables to it. A
+    table neither service has, or [security] (the demo's --secure makes a certificate per
+    role; one file cannot hold both), is a `ConfigError` naming it."""
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+    from bridge.wire.config import load_toml
+
+    doc = load_toml(path)
+    fields = {
+        "master": set(MasterServiceConfig.__dataclass_fields__),
+        "slave": set(SlaveServiceConfig.__dataclass_fields__),
+    }
+    allowed = sorted(fields["master"] | fields["slave"])
+    if "security" in doc:
+        raise ConfigError(
+            f"{path}: [security] is not for `ammt demo -c` (each role needs its own "
+            "certificate): use --secure, or --master-config and --slave-config"
+        )
+    unknown = sorted(set(doc) - set(allowed))
+    if unknown:
+        raise ConfigError(
+            f"{path}: unknown table(s) {', '.join(unknown)}; allowed: {', '.join(allowed)}"
+        )
+    for name, v in doc.items():
+        if not isinstance(v, dict):
+            raise ConfigError(f"{path}: {name} = {v!r}: must be a table")
+    return {role: {k: v for k, v in doc.items() if k in fields[role]} for role in fields}
+
+
+@contextlib.contextmanager
+def demo_role_configs(path: str, where: Path) -> Any:
+    """Write the two services' configs of `ammt demo -c path` into `where`
+    (master-config.toml, slave-config.toml) and check each as its service will load it
+    (the file's values, none of the flags): yields {"master_config": ..., "slave_config":
+    ..., **the run_demo parameters the file sets}. A `ConfigError` from a written file is
+    raised naming `path`, the file the user typed."""
+    from bridge.app import registry
+    from bridge.app.demo import toml_dumps
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+
+    docs = split_demo_config(path)
+    kw: dict[str, Any] = {}
+    written = {role: where / f"{role}-config.toml" for role in docs}
+    for role, doc in docs.items():
+        written[role].write_text(
+            f"# the {role}'s tables of {path} (written by ammt demo -c)\n" + toml_dumps(doc)
+        )
+    try:
+        for role, kind in (("master", MasterServiceConfig), ("slave", SlaveServiceConfig)):
+            registry.load_config(kind, str(written[role]))
+        for param, (table, key) in DEMO_FILE_KEYS.items():
+            role = "master" if table == "master" else "slave"
+            if key in docs[role].get(table, {}):
+                kw[param] = docs[role][table][key]
+        yield {
+            "master_config": str(written["master"]),
+            "slave_config": str(written["slave"]),
+            **kw,
+        }
+    except ConfigError as e:
+        msg, detail = str(e), e.detail
+        for f in written.values():
+            msg, detail = msg.replace(str(f), path), detail.replace(str(f), path)
+        raise ConfigError(msg, detail=detail) from None
+
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    import tempfile
+
     from bridge.app.demo import check_demo, run_demo
 
-    def demo_kwargs(ns: argparse.Namespace) -> dict[str, Any]:
-        """run_demo's parameters; a flag unset (by `check_flags`) is run_demo's default."""
+    if args.config and (args.master_config or args.slave_config):
+        raise ConfigError(
+            "argument -c/--config: not with --master-config or --slave-config (one file for "
+            "both services, or one per service)"
+        )
+    for dest in ("config", "master_config", "slave_config"):  # a file that is not there
+        path = getattr(args, dest)
+        if path is not None and not Path(path).is_file():
+            flag = "-c/--config" if dest == "config" else "--" + dest.replace("_", "-")
+            raise ConfigError(f"argument {flag}: config file not found: {path}")
+
+    def demo_kwargs(ns: argparse.Namespace, files: dict[str, Any]) -> dict[str, Any]:
+        """run_demo's parameters: a flag given, else the -c file's value, else (unset by
+        `check_flags` or never typed) run_demo's default."""
         kw: dict[str, Any] = {
-            param: getattr(ns, dest)
+            "master_config": ns.master_config,
+            "slave_config": ns.slave_config,
+            **files,
+        }
+        kw.update(
+            (param, getattr(ns, dest))
             for dest, (param, _) in DEMO_FLAGS.items()
             if getattr(ns, dest) is not None
-        }
+        )
         if getattr(ns, "env", None) is not None:
             kw["extra_slave"] = ["--env", ns.env]
-        return {**kw, "master_config": ns.master_config, "slave_config": ns.slave_config}
-
-    def run_kwargs(ns: argparse.Namespace) -> dict[str, Any]:
-        return {**demo_kwargs(ns), "secure": ns.secure}
+        return kw
 
     flags = {dest: typed_flag(args, dest, flag) for dest, (_, flag) in DEMO_FLAGS.items()}
     flags["env"] = "--env"
-    for dest in ("master_config", "slave_config"):  # a file that is not there: its flag
-        path = getattr(args, dest)
-        if path is not None and not Path(path).is_file():
-            flag = "--" + dest.replace("_", "-")
-            raise ConfigError(f"argument {flag}: config file not found: {path}")
-    # both services' configs, as the two processes will load them, before either starts
-    check_flags(lambda ns: check_demo(**demo_kwargs(ns)), args, flags)
+
+    def check(files: dict[str, Any]) -> None:
+        """Both services' configs, as the two processes will load them, before either
+        starts."""
+        check_flags(lambda ns: check_demo(**demo_kwargs(ns, files)), args, flags)
+
+    if args.config:
+        with (
+            tempfile.TemporaryDirectory(prefix="ammt-demo-") as tmp,
+            demo_role_configs(args.config, Path(tmp)) as files,
+        ):
+            check(files)  # an error names args.config, not the copies (demo_role_configs)
+    else:
+        check({})
     say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
     with output_dir("demo", args.out) as out:
-        rc, summary = run_demo(
-            out, **run_kwargs(args), say=say, progress=not args.json and sys.stderr.isatty()
-        )
+        files = {}
+        if args.config:
+            with demo_role_configs(args.config, out) as files:
+                pass
+        try:
+            rc, summary = run_demo(
+                out,
+                **demo_kwargs(args, files),
+                secure=args.secure,
+                say=say,
+                progress=not args.json and sys.stderr.isatty(),
+            )
+        except BaseException:  # nothing ran: the copies go, and with them the empty OUT
+            for key in ("master_config", "slave_config"):
+                if key in files:
+                    Path(files[key]).unlink(missing_ok=True)
+            raise
     if rc != 0:
         remove_if_empty(out)
     summary = {**summary, "output": str(out)} if summary else summary
@@ -488,7 +615,14 @@ def _add_service_parser(sub: Subparsers, role: str) -> None:
             type=finite_float(of="seconds"),
             help="seconds to wait for the slave at start, 0 to 3600 (default 10)",
         )
-    p.add_argument("--out", help="write series.csv and summary.json here at exit")
+    p.add_argument(
+        "-o",
+        "--output",
+        "--out",
+        dest="out",
+        metavar="DIR",
+        help="write series.csv and summary.json here at exit (default: none); --out is an alias",
+    )
     p.add_argument("--log", help=f"MCAP log of every exchange (default runs/{role}-<time>.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not record")
     p.add_argument(
@@ -622,30 +756,43 @@ def add_demo_parsers(sub: Subparsers) -> None:
         "delays, loop timing, rejects, watchdog events). Exit 0 when both "
         "services ran and stopped cleanly.",
     )
-    d.add_argument("--scheme", choices=[m.value for m in Scheme], default="adaptive")
+    d.add_argument(
+        "-c",
+        "--config",
+        metavar="FILE",
+        help="one TOML config for both services: the tables of configs/master.toml and "
+        "configs/slave.toml in one file; [transport], [link], [control], [sim], [watchdog], "
+        "[pairing] and [limits] go to both, [master], [device] and [subject] to the master, "
+        "[slave], [robot], [sensor] and [standins] to the slave (written as OUT/master-"
+        "config.toml and OUT/slave-config.toml); flags override it, and it overrides the "
+        "demo's defaults. Not with --master-config/--slave-config",
+    )
+    d.add_argument(
+        "--scheme",
+        choices=[m.value for m in Scheme],
+        help="control scheme of both services (default adaptive)",
+    )
     d.add_argument(
         "--delay-ms",
         dest="delay_ms",
         type=finite_float(of="ms"),
-        default=50.0,
         help="one-way delay each direction, ms, 0 to 60000 (default 50)",
     )
-    d.add_argument("--task", choices=list(TASKS), default="press")
+    d.add_argument("--task", choices=list(TASKS), help="the operator's task (default press)")
     d.add_argument(
         "--duration",
         type=finite_float(of="seconds"),
-        default=20.0,
         help="longest the master runs, seconds; it stops earlier when the operator is "
         "done (the press takes about 12 s) (default 20)",
     )
-    d.add_argument("--seed", type=integer(), default=0, help="virtual subject (default 0)")
+    d.add_argument("--seed", type=integer(), help="virtual subject, >= 0 (default 0)")
     d.add_argument(
         "--rate-hz",
         "--master-rate",
         dest="master_rate",
+        metavar="HZ",
         action=TypedFlag,
         type=finite_float(of="Hz"),
-        default=1000.0,
         help="the master's loop rate, Hz, 1 to 4000 (default 1000; as `ammt master "
         "--rate-hz`); --master-rate is an alias",
     )

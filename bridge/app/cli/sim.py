@@ -133,12 +133,16 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     delays: tuple[float, ...] = CONTACT_DELAYS_MS
     if args.delays:
+        given = comma_list(args.delays) or []
         try:
-            delays = tuple(float(x) for x in args.delays.split(","))
+            delays = tuple(float(x) for x in given)
         except ValueError:
             raise ConfigError(
-                f"argument --delays: {args.delays!r}: expected numbers like 0,50,250"
+                f"argument --delays: {' '.join(args.delays)!r}: expected numbers like 0,50,250 "
+                "or 0 50 250"
             ) from None
+        if not delays:
+            raise ConfigError("argument --delays: no delay given")
     if args.subjects < 1:
         raise ConfigError(f"argument --subjects: {args.subjects}: must be at least 1")
     base = sim_config(args, {"env": "env", "seed": "seed"})
@@ -283,7 +287,11 @@ def add_parsers(sub: Subparsers) -> None:
     )
     c.add_argument("--env", choices=list(ENVIRONMENTS), help="the object (default quadratic)")
     c.add_argument(
-        "--delays", metavar="MS,...", help="comma-separated one-way delays, ms (default 0,50,250)"
+        "--delays",
+        nargs="+",
+        metavar="MS",
+        help="one-way delays, ms, comma- or space-separated (--delays 0,50 or --delays 0 50; "
+        "default 0,50,250)",
     )
     c.add_argument(
         "--schemes",
