@@ -92,17 +92,28 @@ def sim_summary(case: tuple, out_dir: Path, log: bool = False) -> dict:
 
 
 def tick_digest(log_path: Path) -> dict:
-    """Per tick topic: the number of records and the SHA-256 of their data bytes in order."""
-    from mcap.reader import make_reader
+    """Per tick topic: the number of records and the SHA-256 of their bytes in order, each
+    record as the old layout stored it (`msgpack.packb(record.row())`): the columnar
+    batches are decoded (`bridge.logs.reader.tick_columns`) and every row re-packed, so
+    the digest of a columnar log equals that of the per-record log it replaced."""
+    import msgpack
 
-    h = {t: hashlib.sha256() for t in TICK_TOPICS}
-    n = dict.fromkeys(TICK_TOPICS, 0)
-    with open(log_path, "rb") as fh:
-        for _, channel, message in make_reader(fh).iter_messages(topics=list(TICK_TOPICS)):
-            h[channel.topic].update(len(message.data).to_bytes(4, "little"))
-            h[channel.topic].update(message.data)
-            n[channel.topic] += 1
-    return {t: {"records": n[t], "sha256": h[t].hexdigest()} for t in TICK_TOPICS}
+    from bridge.logs.columns import row_tuples
+    from bridge.logs.reader import read_log, tick_columns
+    from bridge.logs.session import TICKS
+
+    msgs = read_log(log_path)[0]
+    out = {}
+    for t in TICK_TOPICS:
+        h = hashlib.sha256()
+        n = 0
+        for row in row_tuples(TICKS[t], tick_columns(msgs, t)):
+            data = msgpack.packb(row)
+            h.update(len(data).to_bytes(4, "little"))
+            h.update(data)
+            n += 1
+        out[t] = {"records": n, "sha256": h.hexdigest()}
+    return out
 
 
 def compute() -> tuple[dict, dict]:

@@ -14,8 +14,9 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgpack
+import numpy as np
 
+from bridge.logs.columns import concat, decode_message, rows
 from bridge.logs.session import TICKS
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -223,8 +224,24 @@ def read_log(path: str | Path) -> tuple[list[LogMessage], dict[str, dict], bool]
     return out, meta, s.complete
 
 
+def tick_columns(msgs: list[LogMessage], topic: str) -> dict[str, np.ndarray]:
+    """Every tick record of `topic` (/master/tick, /slave/tick) as column arrays, in
+    record order: int64, float64 and bool arrays, (n, 3) float64 for vec3 fields. Reads
+    both layouts: columnar batches (`bridge.logs.columns`) and the old one message per
+    record. Raises `ColumnsError` for a batch that does not decode."""
+    fields = TICKS[topic]
+    return concat(
+        fields,
+        (decode_message(fields, m.metadata, m.data) for m in msgs if m.topic == topic),
+    )
+
+
 def iter_ticks(msgs: list[LogMessage], topic: str) -> Iterator[dict]:
-    names = [n for n, _ in TICKS[topic]]
-    for m in msgs:
-        if m.topic == topic:
-            yield dict(zip(names, msgpack.unpackb(m.data), strict=True))
+    """Every tick record of `topic` as a dict of plain values (int, float, bool, [x, y, z]
+    lists), in record order, from either layout (`tick_columns`)."""
+    return rows(TICKS[topic], tick_columns(msgs, topic))
+
+
+def read_ticks(path: str | Path, topic: str) -> dict[str, np.ndarray]:
+    """`tick_columns` of one log file."""
+    return tick_columns(read_log(path)[0], topic)

@@ -11,32 +11,31 @@ from pathlib import Path
 import numpy as np
 
 from bridge.control.metrics import compute_metrics
-from bridge.logs.reader import iter_ticks, read_log
+from bridge.logs.reader import read_log, tick_columns
 from bridge.wire.messages import SlaveToMaster
 
 
 def _series(path: str | Path) -> tuple[dict, dict, dict]:
     msgs, meta, complete = read_log(path)
-    ticks = list(iter_ticks(msgs, "/master/tick"))
-    if not ticks:
+    tk = tick_columns(msgs, "/master/tick")
+    if not len(tk["t_ns"]):
         raise ValueError(
             f"{path}: no /master/tick channel (a master or simulator log is needed for the report)"
         )
     control = json.loads(meta.get("control.master", {}).get("params", "{}"))
     n = tuple(control.get("normal", (0.0, 0.0, 1.0)))
-    t = np.array([tk["t_ns"] for tk in ticks], dtype=np.int64)
-    p = np.array([tk["p_m"] for tk in ticks])
+    t = tk["t_ns"].astype(np.int64)
     s = {
         "t_ns": t,
         "t_s": (t - t[0]) * 1e-9,
-        "x_m": p @ np.array(n),
-        "f_m": np.array([tk["f_m"] * tk["scale"] for tk in ticks]),
-        "f_md": np.array([tk["f_md"] for tk in ticks]),
-        "k_md": np.array([tk["k_md"] for tk in ticks]),
-        "E_m": np.array([tk["E_m"] for tk in ticks]),
-        "master_mode": np.array([tk["mode"] for tk in ticks]),
-        "window": np.array([tk["window"] for tk in ticks], dtype=float),
-        "jump": np.array([tk["jump"] for tk in ticks]),
+        "x_m": tk["p_m"] @ np.array(n),
+        "f_m": tk["f_m"] * tk["scale"],
+        "f_md": tk["f_md"],
+        "k_md": tk["k_md"],
+        "E_m": tk["E_m"],
+        "master_mode": tk["mode"],
+        "window": tk["window"].astype(float),
+        "jump": tk["jump"],
     }
     # f_e and x_s at the slave, aligned on the master's time by the slave's send time
     rx = [

@@ -5,9 +5,11 @@ by `ammt record`):
   /m2s/state, /s2m/state, /s2m/telemetry   wire bytes (msgpack arrays, `bridge.wire.messages`)
   /rejected                                received bytes that failed validation (metadata
                                            of each channel: the key); raw, encoding ""
-  /master/tick, /slave/tick                one record per control period: the controller's
-                                           inputs and outputs (msgpack arrays), enough to
-                                           re-run it (`ammt replay --resim`)
+  /master/tick, /slave/tick                the controller's inputs and outputs of every
+                                           control period, enough to re-run it (`ammt
+                                           replay --resim`), in columnar batches of 100 ms
+                                           (`bridge.logs.columns`; older logs: one msgpack
+                                           array per period)
   /clock                                   twice a second, this side's estimate of the
                                            peer's clock and the one-way delays both ways
                                            (JSON, `bridge.wire.timesync.ClockReport`)
@@ -20,10 +22,17 @@ from __future__ import annotations
 import dataclasses
 import json
 import typing
-
-import msgpack
+from functools import partial
 
 from bridge.control.station import TICK_RECORDS, MasterTick, SlaveTick
+from bridge.logs.columns import (
+    KIND_TYPES,
+    LAYOUT,
+    LAYOUT_VERSION,
+    encode_packed,
+    fields_spec,
+    row_packer,
+)
 from bridge.logs.writer import ChannelSpec, Recorder, _array_schema, wire_schema
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster, Vec3, WireMessage
 from bridge.wire.timesync import ClockReport
@@ -50,14 +59,75 @@ def record_fields(cls: type) -> tuple[tuple[str, str], ...]:
 
 TICKS = {topic: record_fields(cls) for topic, cls in TICK_RECORDS.items()}
 """Each tick channel's fields, from `bridge.control.station`'s records."""
+assert all(f[0] == ("t_ns", "int") for f in TICKS.values()), "t_ns first: batch times use it"
+
+
+TICK_BATCH_S = 0.1
+"""Log time one tick batch spans at most (a crash loses at most the open batch)."""
+TICK_BATCH_ROWS = 4096
+"""Rows in one tick batch at most (a loop faster than 40 kHz closes batches by count)."""
 
 
 def tick_schema(topic: str) -> tuple[str, bytes]:
+    """The jsonschema of ONE tick record as an array (the old per-record layout, and the
+    row `ammt log export` expands batches into)."""
     fields = TICKS[topic]
     title = "ammt." + topic.strip("/").replace("/", "_")
     schema = json.loads(_array_schema(title, list(fields)))
     schema["prefixItems"] = schema["prefixItems"][2:]  # no version/tag on tick records
     return title, json.dumps(schema).encode()
+
+
+def tick_batch_schema(topic: str) -> tuple[str, bytes]:
+    """The jsonschema of a tick channel's columnar batch (`bridge.logs.columns`),
+    generated from the record's fields."""
+    fields = TICKS[topic]
+    title = "ammt." + topic.strip("/").replace("/", "_") + "_batch"
+    cols = {
+        name: {
+            "type": "string",
+            "contentEncoding": "binary",
+            "description": f"{KIND_TYPES[kind]} little-endian, one per row",
+        }
+        for name, kind in fields
+    }
+    schema = {
+        "title": title,
+        "type": "object",
+        "properties": {
+            "version": {"type": "integer", "const": LAYOUT_VERSION},
+            "rows": {"type": "integer"},
+            "columns": {"type": "object", "properties": cols},
+        },
+    }
+    return title, json.dumps(schema).encode()
+
+
+def tick_channel_metadata(topic: str) -> dict[str, str]:
+    """A batched tick channel's metadata: role, layout and its version, the fields."""
+    return {
+        "role": topic.split("/")[1],
+        "direction": "local",
+        "layout": LAYOUT,
+        "layout_version": str(LAYOUT_VERSION),
+        "fields": fields_spec(TICKS[topic]),
+        "batch_s": repr(TICK_BATCH_S),
+        "batch_log_time": "first row",
+    }
+
+
+class _TickBatch:
+    __slots__ = ("ch", "fields", "pack", "rows", "t0", "first")
+
+    def __init__(self, ch: int, topic: str) -> None:
+        self.ch = ch
+        self.fields = TICKS[topic]
+        self.pack = row_packer(self.fields)
+        self.rows: list[bytes] = []
+        """The open batch's rows, packed (`bridge.logs.columns.row_packer`)."""
+        self.t0 = 0
+        self.first = 0
+        """Index of the open batch's first row in the channel."""
 
 
 def clock_schema() -> tuple[str, bytes]:
@@ -102,13 +172,57 @@ def control_metadata(
     )
 
 
-class SessionLog:
-    """One process's view of the exchange, into a `Recorder`."""
+class WireBytes:
+    """The wire bytes of messages logged when sent, for logging them again when received
+    (the simulator's links carry message objects: its rx records would otherwise encode
+    each message a second time). Keyed by the object itself, so a message that is not the
+    one sent (or was sent too long ago) is encoded afresh: never a wrong record.
 
-    def __init__(self, rec: Recorder, role: str) -> None:
+    Two generations of `limit` entries each: the messages of the last `limit` to
+    2 x `limit` sends are found (1 000 m2s a second: 0.5 to 1 s of flight time), and few
+    objects are kept alive for the garbage collector to walk."""
+
+    def __init__(self, limit: int = 512) -> None:
+        self.sent: dict[int, tuple[object, bytes]] = {}
+        """id(msg) -> (msg, bytes); the reference keeps the id from being reused."""
+        self.older: dict[int, tuple[object, bytes]] = {}
+        self.limit = limit
+
+    def keep(self, msg) -> bytes:
+        """`msg.to_wire()`, remembered for `of`."""
+        data: bytes = msg.to_wire()
+        if len(self.sent) >= self.limit:
+            self.older, self.sent = self.sent, {}
+        self.sent[id(msg)] = (msg, data)
+        return data
+
+    def of(self, msg) -> bytes:
+        """The bytes `keep` returned for this very object, else `msg.to_wire()`."""
+        e = self.sent.get(id(msg)) or self.older.get(id(msg))
+        if e is not None and e[0] is msg:
+            return e[1]
+        data: bytes = msg.to_wire()
+        return data
+
+
+class SessionLog:
+    """One process's view of the exchange, into a `Recorder`. `tick` batches rows: one
+    thread ticks a given SessionLog (its control loop), and the recorder is closed after
+    that loop stopped (close writes the open batches)."""
+
+    def __init__(self, rec: Recorder, role: str, wire_bytes: WireBytes | None = None) -> None:
+        """wire_bytes: shared by the sessions of one process whose links carry message
+        objects (the simulator), for `tx_msg` / `rx_msg`."""
         self.rec = rec
         self.role = role
+        self.wire_bytes = wire_bytes if wire_bytes is not None else WireBytes()
         self._ch: dict[tuple[str, str], int] = {}
+        self._batches: dict[str, _TickBatch] = {}
+        self._tx: dict[str, int] = {}
+        self._rx: dict[str, int] = {}
+        """The handles of this role's own tx and rx channels by topic (the hot path)."""
+        self._span_ns = int(TICK_BATCH_S * 1e9)
+        rec.before_close(self.flush)
 
     def wire_channel(self, topic: str, direction: str, role: str | None = None) -> int:
         key = (topic, direction + (role or self.role))
@@ -125,10 +239,35 @@ class SessionLog:
         return self._ch[key]
 
     def tx(self, topic: str, t_ns: int, payload: bytes, seq: int, role: str | None = None) -> None:
-        self.rec.write(self.wire_channel(topic, "tx", role), t_ns, payload, t_ns, seq)
+        ch = self._tx.get(topic) if role is None else None
+        if ch is None:
+            ch = self.wire_channel(topic, "tx", role)
+            if role is None:
+                self._tx[topic] = ch
+        self.rec.write(ch, t_ns, payload, t_ns, seq)
 
     def rx(self, topic: str, t_ns: int, payload: bytes, msg, role: str | None = None) -> None:
-        self.rec.write(self.wire_channel(topic, "rx", role), t_ns, payload, msg.t_send_ns, msg.seq)
+        ch = self._rx.get(topic) if role is None else None
+        if ch is None:
+            ch = self.wire_channel(topic, "rx", role)
+            if role is None:
+                self._rx[topic] = ch
+        self.rec.write(ch, t_ns, payload, msg.t_send_ns, msg.seq)
+
+    def tx_msg(self, topic: str, t_ns: int, msg) -> None:
+        """`tx` of a message object: encoded once, the bytes kept for its `rx_msg`
+        (`WireBytes.keep`)."""
+        ch = self._tx.get(topic)
+        if ch is None:
+            ch = self._tx[topic] = self.wire_channel(topic, "tx")
+        self.rec.write(ch, t_ns, self.wire_bytes.keep(msg), t_ns, msg.seq)
+
+    def rx_msg(self, topic: str, t_ns: int, msg) -> None:
+        """`rx` of a message object, with the bytes it was sent as (`WireBytes.of`)."""
+        ch = self._rx.get(topic)
+        if ch is None:
+            ch = self._rx[topic] = self.wire_channel(topic, "rx")
+        self.rec.write(ch, t_ns, self.wire_bytes.of(msg), msg.t_send_ns, msg.seq)
 
     def rejected(self, key: str, t_ns: int, payload: bytes, kind: str) -> None:
         ck = ("/rejected", key + kind)
@@ -174,17 +313,37 @@ class SessionLog:
         self.rec.write(self._ch[key], t_ns, data, t_ns, 0)
 
     def tick(self, topic: str, record: MasterTick | SlaveTick) -> None:
-        """One tick record (`bridge.control.station`) on `topic`, at its own time."""
-        key = (topic, "tick")
-        if key not in self._ch:
-            name, schema = tick_schema(topic)
-            self._ch[key] = self.rec.channel(
-                ChannelSpec(
-                    topic,
-                    name,
-                    schema,
-                    metadata={"role": topic.split("/")[1], "direction": "local"},
-                )
-            )
-        t_ns = record.t_ns
-        self.rec.write(self._ch[key], t_ns, msgpack.packb(record.row()), t_ns, 0)
+        """One tick record (`bridge.control.station`) into `topic`'s open batch; the batch
+        is written when it spans `TICK_BATCH_S` of log time or holds `TICK_BATCH_ROWS`
+        rows (its columnar encoding runs on the recorder's thread when it has one), and
+        at `flush()` / the recorder's close."""
+        b = self._batches.get(topic)
+        if b is None:
+            b = self._open_batch(topic)
+        rows = b.rows
+        rows.append(b.pack(record))
+        if len(rows) == 1:
+            b.t0 = record.t_ns
+        elif record.t_ns - b.t0 >= self._span_ns or len(rows) >= TICK_BATCH_ROWS:
+            self._emit(b)
+
+    def _open_batch(self, topic: str) -> _TickBatch:
+        name, schema = tick_batch_schema(topic)
+        ch = self.rec.channel(
+            ChannelSpec(topic, name, schema, metadata=tick_channel_metadata(topic))
+        )
+        b = self._batches[topic] = _TickBatch(ch, topic)
+        return b
+
+    def _emit(self, b: _TickBatch) -> None:
+        rows, b.rows = b.rows, []
+        first, b.first = b.first, b.first + len(rows)
+        t1 = int.from_bytes(rows[-1][:8], "little", signed=True)  # t_ns: the first field
+        self.rec.write_later(b.ch, b.t0, partial(encode_packed, b.fields, rows), t1, first)
+
+    def flush(self) -> None:
+        """Write the open tick batches (the recorder's `close()` calls this first). Call
+        it from the thread that calls `tick`, or after that thread stopped."""
+        for b in self._batches.values():
+            if b.rows:
+                self._emit(b)

@@ -10,6 +10,13 @@ from typing import Any
 
 import msgpack
 
+from bridge.logs.columns import (
+    ColumnsError,
+    decode_batch,
+    decode_message,
+    is_batch_channel,
+    row_tuples,
+)
 from bridge.logs.reader import NotMcapError, read_log, scan_log
 from bridge.logs.session import TICKS, WIRE_TOPICS, clock_schema, tick_schema
 from bridge.logs.writer import ChannelSpec, Recorder
@@ -39,30 +46,45 @@ def info(path: str | Path) -> dict:
     `NotMcapError` for a file that is not MCAP."""
     s = scan_log(path)
     per: dict[tuple, list[int]] = defaultdict(list)
+    rows: dict[tuple, list[tuple[int, int, int]]] = defaultdict(list)
+    """Batched tick channels: (first row's time, last row's time, rows) per batch."""
     for rec in s.messages:
         ch = s.channels.get(rec.channel_id)
         if ch is None:
             continue
         md = ch.metadata
-        per[(ch.topic, md.get("role", ""), md.get("direction", ""), md.get("kind", ""))].append(
-            rec.log_time
-        )
+        key = (ch.topic, md.get("role", ""), md.get("direction", ""), md.get("kind", ""))
+        per[key].append(rec.log_time)
+        if ch.topic in TICKS and is_batch_channel(md):
+            try:
+                n = len(decode_batch(TICKS[ch.topic], rec.data)["t_ns"])
+            except ColumnsError:
+                n = 0
+            rows[key].append((rec.log_time, rec.publish_time, n))
     times_all = [t for ts in per.values() for t in ts]
     t0 = min(times_all, default=0)
     t1 = max(times_all, default=0)
+    for batches in rows.values():  # a batch's last row can be the log's last time
+        t1 = max([t1] + [b[1] for b in batches])
     channels = []
-    for (topic, role, direction, kind), times in sorted(per.items()):
+    for key, times in sorted(per.items()):
+        topic, role, direction, kind = key
         span = (max(times) - min(times)) * 1e-9
-        channels.append(
-            {
-                "topic": topic,
-                "role": role,
-                "direction": direction,
-                **({"kind": kind} if kind else {}),
-                "messages": len(times),
-                "rate_hz": (len(times) - 1) / span if span > 0 else None,
-            }
-        )
+        c = {
+            "topic": topic,
+            "role": role,
+            "direction": direction,
+            **({"kind": kind} if kind else {}),
+            "messages": len(times),
+            "rate_hz": (len(times) - 1) / span if span > 0 else None,
+        }
+        if key in rows:  # a batched tick channel: its records (ticks) too
+            b = rows[key]
+            n_rows = sum(r[2] for r in b)
+            span = (max(r[1] for r in b) - min(r[0] for r in b)) * 1e-9
+            c["records"] = n_rows
+            c["record_rate_hz"] = (n_rows - 1) / span if span > 0 else None
+        channels.append(c)
     return {
         "file": str(path),
         "complete": s.complete,
@@ -98,6 +120,9 @@ def format_info(d: dict) -> str:
     for c in d["channels"]:
         rate = f"{c['rate_hz']:9.1f} Hz" if c["rate_hz"] else "        -   "
         extra = f" [{c['kind']}]" if c.get("kind") else ""
+        if "records" in c:
+            r = c["record_rate_hz"]
+            extra += f" = {c['records']} ticks" + (f" at {r:.1f} Hz" if r else "")
         lines.append(
             f"  {c['topic']:18s} {c['role']:7s} {c['direction']:6s} "
             f"{c['messages']:9d} msgs {rate}{extra}"
@@ -208,7 +233,7 @@ def export_foxglove(path: str | Path, out: str | Path) -> dict:
     every wire and tick channel, topics prefixed with role and direction
     (/master/tx/m2s/state, /master/tick, ...). Times are kept."""
     msgs, meta, complete = read_log(path)
-    rec = Recorder(out, clock_offset_ns=0)
+    rec = Recorder(out, clock_offset_ns=0, threaded=False)
     for name, data in meta.items():
         rec.metadata(name, data)
     chans: dict[tuple, int] = {}
@@ -221,9 +246,26 @@ def export_foxglove(path: str | Path, out: str | Path) -> dict:
             ]
             topic = f"/{m.metadata.get('role', 'bus')}/{m.metadata.get('direction', '')}{m.topic}"
             title = f"ammt.{cls.__name__}"
-        elif m.topic in TICKS:
+        elif m.topic in TICKS:  # one JSON message per tick, at the tick's own time
             fields = list(TICKS[m.topic])
             topic, title = m.topic, tick_schema(m.topic)[0]
+            key = (topic, title)
+            if key not in chans:
+                chans[key] = rec.channel(
+                    ChannelSpec(topic, title, _object_schema(title, fields), encoding="json")
+                )
+            cols = decode_message(fields, m.metadata, m.data)
+            t_ns = cols["t_ns"]
+            if not len(t_ns):
+                continue
+            off = m.log_time - int(t_ns[0])  # the log's clock offset (0: simulator)
+            ch = chans[key]
+            for i, row in enumerate(row_tuples(fields, cols)):
+                t = row[0] + off
+                obj = _as_object(fields, row)
+                rec.write(ch, t, json.dumps(obj).encode(), t, (m.sequence + i) & 0xFFFFFFFF)
+            counts[topic] += len(t_ns)
+            continue
         elif m.topic == "/clock":  # JSON already: kept as it is, per role
             topic = f"/{m.metadata.get('role', 'bus')}/clock"
             key = (topic, "clock")

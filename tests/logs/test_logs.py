@@ -111,9 +111,10 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
     assert d["identical"] and d["roles"]["master"]["ticks"] == 24000
     assert all(v == 0 for v in d["roles"]["slave"]["max_diff"].values())
     # a log whose recorded outputs were altered is caught
-    import msgpack
+    import numpy as np
     from mcap.writer import Writer
 
+    from bridge.logs.columns import decode_batch, encode_rows, row_tuples
     from bridge.logs.session import TICKS
 
     bad = tmp_path / "tampered.mcap"
@@ -134,15 +135,17 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
         }
         for name, data in meta.items():
             w.add_metadata(name, data)
-        f_m = [n for n, _ in TICKS["/master/tick"]].index("f_m")
+        fields = TICKS["/master/tick"]
         done = False
         for _, ch, m in reader.iter_messages():
             data = m.data
             if ch.topic == "/master/tick" and not done:
-                vals = msgpack.unpackb(data)
-                if vals[f_m] > 1.0:
-                    vals[f_m] += 1e-6
-                    data = msgpack.packb(vals)
+                cols = {k: v.copy() for k, v in decode_batch(fields, data).items()}
+                big = np.flatnonzero(cols["f_m"] > 1.0)
+                if len(big):
+                    cols["f_m"][big[0]] += 1e-6  # one tick's recorded output, in one batch
+                    rows = list(row_tuples(fields, cols))
+                    data = encode_rows(fields, rows)
                     done = True
             w.add_message(cids[ch.id], m.log_time, data, m.publish_time, m.sequence)
         w.finish()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from mcap.reader import make_reader
 
 from bridge.app.cli import main
 from bridge.logs import tools
@@ -20,8 +21,11 @@ def sim_log(tmp_path_factory):
 def test_recover_skips_a_corrupt_chunk_and_keeps_the_rest(sim_log, tmp_path):
     data = bytearray(sim_log.read_bytes())
     n_all = len(read_log(sim_log)[0])
-    mid = len(data) // 2
-    for i in range(64):  # 64 flipped bytes in the middle of the file
+    with open(sim_log, "rb") as fh:  # the chunk in the middle of the file (the message
+        chunks = make_reader(fh).get_summary().chunk_indexes  # indexes between them are not)
+    c = chunks[len(chunks) // 2]
+    mid = c.chunk_start_offset + c.chunk_length // 2
+    for i in range(64):  # 64 flipped bytes in the middle of that chunk
         data[mid + i] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
