@@ -10,7 +10,7 @@ the open chunk's `bytearray` and appends (log_time, offset) to a flat per-channe
 metadata, the chunk, its message indexes, chunk indexes, statistics, summary offsets,
 footer) is serialised by the `mcap` library's own record classes, so the framing is the
 library's. The files are ordinary MCAP: `mcap.reader.make_reader` reads them with CRC
-checks on (tests/logs/test_fastmcap.py), and so does `bridge.logs.reader.scan_log`.
+checks on (tests/logs/test_columnar.py), and so does `bridge.logs.reader.scan_log`.
 
 Same API subset as `mcap.writer.Writer`: `start`, `register_schema`, `register_channel`,
 `add_message`, `add_metadata`, `flush`, `finish`. Not thread-safe (the recorder's one
