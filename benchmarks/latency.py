@@ -231,7 +231,7 @@ def main() -> None:
         f"link shim error at 50 ms (published - due), {len(e)} messages: "
         f"p50 {e50:.3f} ms  p99 {e99:.3f} ms  max {e.max():.3f} ms  (target p99 <= 0.5)"
     )
-    for hz in (1000.0, 4000.0):
+    for hz in (1000.0, 4000.0) if args.loop_seconds > 0 else ():
         st = loop_lateness(hz, args.loop_seconds)
         print(
             f"master loop at {hz:.0f} Hz for {args.loop_seconds:g} s: rate "

@@ -574,11 +574,15 @@ RATE_MIN_FRACTION = 0.95
 """The verdict's WARN threshold: the master's loop rate under this fraction of its target."""
 LATENESS_MAX_US = 1000.0
 """The verdict's WARN threshold: the master's lateness p99 over this (1 ms)."""
+OVERRUN_MAX_FRACTION = 0.001
+"""The verdict's WARN threshold: the master's overruns over this fraction of its periods
+(issue 14's 4 kHz target: < 0.1 %)."""
 
 
 def timing_verdict(summary: dict, target_hz: float) -> tuple[str, list[str]]:
     """("OK", []) or ("WARN", reasons): the master's rate under 95 % of `target_hz`, its
-    lateness p99 over 1 ms, or any watchdog event."""
+    lateness p99 over 1 ms, its overruns over 0.1 % of its periods, or any watchdog
+    event."""
     reasons = []
     rate = summary.get("master_rate_hz")
     if rate is not None and rate < RATE_MIN_FRACTION * target_hz:
@@ -586,6 +590,12 @@ def timing_verdict(summary: dict, target_hz: float) -> tuple[str, list[str]]:
     late = summary.get("master_lateness_us_p99")
     if late is not None and late > LATENESS_MAX_US:
         reasons.append(f"master lateness p99 {late / 1e3:.3g} ms > {LATENESS_MAX_US / 1e3:g} ms")
+    over = summary.get("master_overrun_fraction")
+    if over is not None and over > OVERRUN_MAX_FRACTION:
+        reasons.append(
+            f"master overruns {over:.2%} of periods > {OVERRUN_MAX_FRACTION:.1%}"
+            f" ({summary.get('master_overruns')})"
+        )
     events = summary.get("watchdog_events") or 0
     if events > 0:
         reasons.append(f"{events} watchdog event{'s' if events != 1 else ''}")
@@ -597,9 +607,16 @@ def verdict_line(summary: dict) -> str:
     lateness p99 0.12 ms, no watchdog event)`."""
     rate, late = summary.get("master_rate_hz"), summary.get("master_lateness_us_p99")
     if summary.get("verdict") == "OK":
+        worst = summary.get("master_worst_second") or {}
+        w99 = worst.get("lateness_us_p99")
+        over = summary.get("master_overruns")
+        extra = "" if over is None else f", {over} overrun{'s' if over != 1 else ''}"
+        if w99 is not None:
+            extra += f", worst second p99 {_g(w99 / 1e3)} ms"
         return (
             f"demo: timing OK (master {_g(rate)} Hz of {_g(summary.get('master_target_hz'))} "
-            f"Hz, lateness p99 {_g(None if late is None else late / 1e3)} ms, no watchdog event)"
+            f"Hz, lateness p99 {_g(None if late is None else late / 1e3)} ms{extra}, "
+            "no watchdog event)"
         )
     return "demo: timing WARN: " + "; ".join(summary.get("verdict_reasons", []))
 
@@ -623,6 +640,17 @@ def closing_lines(summary: dict) -> list[str]:
 
 def _g(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.4g}"
+
+
+def _worst(loop: dict) -> dict | None:
+    """A loop's worst second (`bridge.services.loop.LoopStats`: the 1-s window with the most
+    overruns, then the highest lateness p99) in the demo's summary: when, p50/p99/max
+    lateness, overruns."""
+    w = loop.get("worst_second")
+    if not w:
+        return None
+    keys = ("t_s", "lateness_us_p50", "lateness_us_p99", "lateness_us_max", "overruns")
+    return {k: w.get(k) for k in keys}
 
 
 def round_floats(obj: Any, digits: int = 6) -> Any:
@@ -681,7 +709,21 @@ def merge_summaries(
         "master_rate_hz": loop.get("rate_hz"),
         "master_target_hz": master_rate_hz,
         "master_lateness_us_p99": loop.get("lateness_us_p99"),
+        "master_lateness_us_p50": loop.get("lateness_us_p50"),
+        "master_lateness_us_max": loop.get("lateness_us_max"),
+        "master_overruns": loop.get("overruns"),
+        "master_overrun_fraction": (loop.get("run") or {}).get("overrun_fraction"),
+        "master_worst_second": _worst(loop),
+        "master_isolation": ms.get("isolation", "thread"),
+        "master_servo": {
+            k: v
+            for k, v in (ms.get("servo") or {}).items()
+            if k in ("sched", "affinity", "mlockall", "spin_us", "gc")
+        }
+        or None,
         "slave_rate_hz": ss.get("loop", {}).get("rate_hz"),
+        "slave_lateness_us_p99": ss.get("loop", {}).get("lateness_us_p99"),
+        "slave_worst_second": _worst(ss.get("loop", {})),
         "rejected": ms["s2m"]["rejected_total"] + ss["m2s"]["rejected_total"],
         # the slave holding after the master has finished is the end of the run, not a fault
         "watchdog_events": ms["watchdog"]["events"]

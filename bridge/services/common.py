@@ -225,13 +225,20 @@ class ServiceBase:
         """After a station's tick: send its message (if the schedule had one) through the
         egress shim, and log the message and the tick record."""
         out = self.station.sent
+        if out is None:
+            self.publish_encoded(ep, now, tick, b"", 0)
+        else:
+            self.publish_encoded(ep, now, tick, out.to_wire(), out.seq)
+
+    def publish_encoded(self, ep: Endpoint, now: int, tick: Any, payload: bytes, seq: int) -> None:
+        """`publish` with the period's message already encoded (`payload`, empty: none),
+        as the servo process hands it over (`bridge.services.servo`)."""
         slog = self.slog
-        if out is not None:
-            payload = out.to_wire()
+        if payload:
             ep.pump.submit(payload if self.tx_auth is None else self.tx_auth.sign(payload))
             self.sent += 1
             if slog is not None:
-                slog.tx(self.tx_topic, now, payload, out.seq)
+                slog.tx(self.tx_topic, now, payload, seq)
         if slog is not None:
             slog.tick(self.tick_topic, tick)
             if now - self._clock_logged_ns >= CLOCK_LOG_NS:

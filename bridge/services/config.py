@@ -46,6 +46,16 @@ def _check_rate(
     check_number(name, value, MIN_RATE_HZ, hi, unit="Hz", hi_name=hi_name)
 
 
+ISOLATIONS = ("process", "thread")
+
+
+def _check_servo(isolation: str, rt_priority: int, cpu: int) -> None:
+    if isolation not in ISOLATIONS:
+        raise ValueError(f"isolation = {show(isolation)}; allowed: {', '.join(ISOLATIONS)}")
+    check_number("servo_rt_priority", rt_priority, 0, 99, integer=True)
+    check_number("servo_cpu", cpu, -2, 4095, integer=True, unit="(-1: the last CPU, -2: none)")
+
+
 def _check_loop(rate_hz: float, duration_s: float, spin_us: float) -> None:
     _check_rate("rate_hz", rate_hz)
     check_number("duration_s", duration_s, 0.0, MAX_DURATION_S, unit="s (0: until stopped)")
@@ -89,9 +99,27 @@ class MasterLoopConfig:
     stop_when_done: bool = True
     """Stop half a second after the simulated operator finished its task (false: keep
     running until duration_s or a signal, as a soak test does)."""
+    isolation: str = "process"
+    """Where the haptic loop runs: "process", its own process (`bridge.services.servo`)
+    that shares nothing with Zenoh's threads, the link shim and the recorder but a block of
+    shared memory; "thread", in the service's process (the old loop, kept to measure
+    against and for devices that cannot be handed to another process)."""
+    servo_rt_priority: int = 80
+    """isolation = "process": the servo process asks for SCHED_FIFO at this priority (1-99;
+    0: stay SCHED_OTHER). Refused without the privilege: the summary says so."""
+    servo_cpu: int = -1
+    """isolation = "process": the CPU the servo process is pinned to; -1: the last CPU
+    this process may use; -2: not pinned."""
+    fifo_spin_us: float = 50.0
+    """isolation = "process" with SCHED_FIFO granted: the spin before each period (at most
+    spin_us). A SCHED_FIFO task wakes within microseconds of its sleep's end, so a long
+    spin only burns the CPU the network process needs (4 kHz, measured here: p99 lateness
+    3-10 us with 20-400 us of spin, 63 % of a core at 400 us, 33 % at 50 us)."""
 
     def __post_init__(self) -> None:
         _check_loop(self.rate_hz, self.duration_s, self.spin_us)
+        _check_servo(self.isolation, self.servo_rt_priority, self.servo_cpu)
+        check_number("fifo_spin_us", self.fifo_spin_us, 0.0, MAX_SPIN_US, unit="us")
         # the master sends at most once per tick: a faster m2s rate is a config mistake
         _check_rate("m2s_rate_hz", self.m2s_rate_hz, self.rate_hz, hi_name="rate_hz")
         # a record rate above the loop rate records every tick (no more rows than ticks)
@@ -108,9 +136,21 @@ class SlaveLoopConfig:
     """0: run until SIGINT/SIGTERM."""
     spin_us: float = 200.0
     """As the master's; the robot's controller interpolates, so less precision is needed."""
+    isolation: str = "process"
+    """As the master's: "process", the loop (robot, sensor, `SlaveStation`) in a servo
+    process of its own; "thread", in the service's process."""
+    servo_rt_priority: int = 70
+    """As the master's; below the master's 80, so that on one machine the haptic loop
+    preempts the robot's."""
+    servo_cpu: int = -1
+    """As the master's."""
+    fifo_spin_us: float = 50.0
+    """As the master's."""
 
     def __post_init__(self) -> None:
         _check_loop(self.rate_hz, self.duration_s, self.spin_us)
+        _check_servo(self.isolation, self.servo_rt_priority, self.servo_cpu)
+        check_number("fifo_spin_us", self.fifo_spin_us, 0.0, MAX_SPIN_US, unit="us")
         # telemetry above the loop rate is sent every tick
         _check_rate("telemetry_hz", self.telemetry_hz)
 

@@ -3,6 +3,12 @@
 Each period: poll the device, take the newest slave message, step `MasterController` (the
 simulator's object, unchanged), scale its force by the arrival watchdog, render, and every
 m2s period send the state to the slave through the egress link shim.
+
+`[master] isolation`: "process" (default) runs that loop in a servo process of its own
+(`bridge.services.servo`); this process keeps Zenoh, the inbox, pairing, the clock
+estimate, the link shim, signing, the recorder, status queries and the summary, and gets
+each period's record and message through shared memory. "thread" runs the loop here, in a
+thread beside those (the loop before issue 14).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from bridge.net.pairing import PairingError, PairRequest, request_pairing, wait_
 from bridge.net.transport import TransportError
 from bridge.services.common import ServiceBase
 from bridge.services.config import MasterServiceConfig
+from bridge.services.servo import FINISHED, STATE_NAMES, LoopView, Servo, ServoError
 from bridge.services.spool import RowSpool
 from bridge.wire.messages import SlaveToMaster
 from bridge.wire.units import F_TARGET
@@ -86,6 +93,12 @@ class MasterService(ServiceBase):
         self.f_target = TASKS[cfg.sim.task]().f_target if cfg.sim.task in TASKS else F_TARGET
         self.limits = cfg.limits.make(self.f_target, (0.0, 0.0, 0.0), cfg.control.normal)
         self.ctrl.set_limits(self.limits)
+        self.servo: Servo | None = None
+        """isolation = "process": the servo process's handle (None before and after)."""
+        self.servo_report: dict = {}
+        """What the servo reported last (pid, scheduling, affinity, gc, why it ended)."""
+        self._servo_status: tuple | None = None
+        self._t0_row: int | None = None
 
     def _record_s2m(self, msg: SlaveToMaster, t_arrival: int) -> None:
         self.s2m_log.append(
@@ -108,11 +121,61 @@ class MasterService(ServiceBase):
                 "k_md": c.model.k,
                 "model_updates": len(self.station.jumps),
                 "t0_ns": self.t0_ns,
+                "isolation": self.cfg.master.isolation,
             }
         )
+        if self.cfg.master.isolation == "process":
+            self._servo_overlay(out)
         return out
 
+    def _servo_overlay(self, out: dict) -> None:
+        """Status fields the servo process owns, from its status slot (the last one read
+        once it has stopped)."""
+        servo = self.servo
+        if servo is not None:
+            v = servo.status()
+            if v is not None:
+                self._servo_status = v
+            self.servo_report = servo.ch.read_extras() or self.servo_report
+        v = self._servo_status
+        if v is not None:
+            from bridge.control.master import MasterMode
+
+            out.update(
+                {
+                    "servo_state": STATE_NAMES[int(v[0])],
+                    "f_m": v[1],
+                    "f_md": v[2],
+                    "k_md": v[3],
+                    "mode": MasterMode(int(v[4])).name,
+                    "stale": v[9],
+                    "watchdog": {"tripped": bool(v[6]), "events": v[7], "scale": v[8]},
+                    "t0_ns": v[13] or None,
+                    "ring_dropped": v[16],
+                }
+            )
+            out["model_updates"] = len(self.station.jumps)
+        rep = dict(self.servo_report)
+        if "limits" in rep:
+            out["limits"] = rep.pop("limits")
+        out["servo"] = rep
+
+    def _slave_tripped(self) -> bool:
+        if self.servo is not None:
+            v = self.servo.status()
+            return bool(v[6]) if v is not None else False
+        return self.wd.tripped
+
+    def _next_seq(self) -> int:
+        if self.servo is not None:
+            v = self.servo.status()
+            if v is not None:
+                return int(v[5]) + 1
+        return self.ctrl.seq + 1
+
     def _run(self, stop: threading.Event) -> dict:
+        if self.cfg.master.isolation == "process":
+            return self._run_process(stop)
         cfg = self.cfg
         device = self.make_device()
         try:
@@ -160,14 +223,135 @@ class MasterService(ServiceBase):
             self.state = "stopped"
         return self.finish()
 
+    def _run_process(self, stop: threading.Event) -> dict:
+        """The run with the loop in the servo process: start it (it opens the device, forces
+        off: a missing device is reported before the wait for the slave), then Zenoh, the
+        pairing, go; then relay messages in and records out until the servo ends."""
+        cfg = self.cfg
+        servo = self.servo = Servo(
+            "master", self._layout(), cfg, self.boot, self.make_device, self._on_rows
+        )
+        self.loop = LoopView(cfg.master.rate_hz)  # type: ignore[assignment]
+        self.inbox.listeners.append(servo.offer)
+        try:
+            servo.wait_ready()
+            with Endpoint(
+                self.role,
+                cfg.transport,
+                f"ammt/{cfg.transport.pair}/m2s/state",
+                cfg.link,
+                self.status,
+                seed=cfg.sim.seed,
+            ) as ep:
+                self.endpoint = ep
+                self.last_pump = ep.pump
+                try:
+                    ep.refuse_if_running("master")
+                    ep.subscribe(ep.keys.s2m, self.inbox.on_sample)
+                    log.info("waiting for the slave on %s", ep.keys.alive("slave"))
+                    ep.wait_peer("slave", cfg.master.wait_peer_s, stop)
+                    if not self._pair(ep, cfg.master.wait_peer_s, stop):
+                        if stop.is_set():
+                            return self.finish()
+                        raise TransportError(
+                            f"the slave on {ep.keys.root} did not answer the pairing request "
+                            f"within {cfg.master.wait_peer_s:g} s"
+                        )
+                    pairer = threading.Thread(
+                        target=self._repair, args=(ep, stop), name="master-pairing", daemon=True
+                    )
+                    pairer.start()
+                    slog = self.slog
+                    if slog is not None:
+                        slog.rec.metadata("link", ep.pump.settings.as_dict())
+                    self.log_limits(self.limits, None)
+                    self.state = "running"
+                    log.info(
+                        "running %s at %g Hz in servo process %d, link %s",
+                        cfg.control.scheme.value,
+                        cfg.master.rate_hz,
+                        servo.pid,
+                        ep.pump.settings.as_dict(),
+                    )
+                    servo.go()
+                    try:
+                        servo.wait(stop)
+                    finally:
+                        self._done.set()
+                        pairer.join(timeout=2.0)
+                finally:
+                    self.endpoint = None
+            self._servo_overlay({})
+            if servo.error is not None:
+                raise ServoError(servo.error)
+            v = self._servo_status
+            if v is not None and int(v[0]) == FINISHED:
+                self.task_done = bool(v[11])
+            log.info("the servo ended: %s", self.servo_report.get("end", "?"))
+        finally:
+            self.state = "stopped"
+            self._servo_overlay({})
+            self.servo = None  # status queries from now on: the last figures read
+            servo.close()
+            self.loop.end()  # type: ignore[attr-defined]
+        return self.finish()
+
+    @staticmethod
+    def _layout():
+        from bridge.services.servo import master_layout
+
+        return master_layout()
+
+    def _on_rows(self, rows: list) -> None:
+        """The servo's rows (on the drain thread): sign, submit and log each period's
+        message, log its tick record, keep the series, the model updates and the loop's
+        timing."""
+        from bridge.control.station import MasterTick
+
+        ep = self.endpoint
+        st = self.station
+        t_ns, late, over = [], [], []
+        for vals, payload in rows:
+            t = vals[0]
+            tk = MasterTick(t, vals[1:4], vals[4:7], *vals[7:19])
+            if ep is not None:
+                self.publish_encoded(ep, t, tk, payload, vals[27])
+            if self._t0_row is None:
+                self._t0_row = self.t0_ns = t
+            if tk.jump == tk.jump:  # not NaN: a model update
+                st.jumps.append(((t - self._t0_row) * 1e-9, tk.jump))
+            elif vals[23] == vals[23]:
+                st.resets.append(((t - self._t0_row) * 1e-9, vals[23]))
+            if vals[26]:
+                self.rows.append(
+                    (
+                        t,
+                        vals[19],
+                        tk.f_m * tk.scale,
+                        tk.f_md,
+                        tk.k_md,
+                        tk.x_ref,
+                        tk.E_m,
+                        tk.mode,
+                        tk.phase,
+                        tk.window,
+                        tk.scale,
+                        vals[20],
+                        vals[21],
+                        vals[22],
+                    )
+                )
+            t_ns.append(t)
+            late.append(vals[24])
+            over.append(vals[25])
+        self.loop.add(t_ns, late, over)  # type: ignore[attr-defined]
+
     def _pair(self, ep: Endpoint, timeout_s: float, stop: threading.Event) -> bool:
         """Handshake with the slave (`bridge.net.pairing`); True once paired. A refusal (a
         slave paired with another live master, another scheme) ends the run with its
         reason."""
         cfg = self.cfg
-        req = PairRequest(
-            self.boot, cfg.control.scheme.value, self.params_digest, self.ctrl.seq + 1
-        )
+        req = PairRequest(self.boot, cfg.control.scheme.value, self.params_digest, self._next_seq())
         try:
             reply = wait_paired(
                 lambda: request_pairing(
@@ -185,6 +369,8 @@ class MasterService(ServiceBase):
         if reply is None:
             return False
         self.inbox.pair(reply.slave_boot, reply.next_seq)
+        if self.servo is not None:
+            self.servo.clear()
         log.info("paired with slave %x", reply.slave_boot)
         return True
 
@@ -192,7 +378,7 @@ class MasterService(ServiceBase):
         """While the run lasts: when the slave falls silent (a stall, a restart: a new
         incarnation), ask it to pair again, every 100 ms, until it answers."""
         while not (stop.is_set() or self._done.is_set()):
-            if self.wd.tripped:
+            if self._slave_tripped():
                 try:
                     self._pair(ep, 0.0, self._done)
                 except TransportError as e:

@@ -4,6 +4,10 @@ Each period: poll the robot and the sensor, take the newest master message, step
 `SlaveController` (the simulator's object, unchanged) and command the robot, then send the
 slave's state to the master through the egress link shim. When the master falls silent
 (no arrival for the watchdog timeout) the robot holds where it is until messages return.
+
+`[slave] isolation`: "process" (default) runs that loop in a servo process of its own
+(`bridge.services.servo`, the master's machinery), "thread" in this process beside Zenoh,
+the shim and the recorder, as before issue 14.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from bridge.net.pairing import PairingServer
 from bridge.net.transport import control_publisher
 from bridge.services.common import ServiceBase
 from bridge.services.config import SlaveServiceConfig
+from bridge.services.servo import STATE_NAMES, LoopView, Servo, ServoError, slave_layout
 from bridge.services.spool import RowSpool
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
 from bridge.wire.units import F_TARGET
@@ -61,6 +66,11 @@ class SlaveService(ServiceBase):
             spin_us=cfg.slave.spin_us,
         )
         self.telemetry_sent = 0
+        self.servo: Servo | None = None
+        self.servo_report: dict = {}
+        self._servo_status: tuple | None = None
+        self._rows_seen = 0
+        self._was_holding = False
 
     def status(self, full: bool = False) -> dict:
         c = self.ctrl
@@ -75,11 +85,66 @@ class SlaveService(ServiceBase):
                 "telemetry_sent": self.telemetry_sent,
                 "t0_ns": self.t0_ns,
                 "pair_refused": dict(self.pairing.refused) if self.pairing else {},
+                "isolation": self.cfg.slave.isolation,
             }
         )
+        if self.cfg.slave.isolation == "process":
+            self._servo_overlay(out)
         return out
 
+    def _servo_overlay(self, out: dict) -> None:
+        """Status fields the servo process owns, from its status slot."""
+        servo = self.servo
+        if servo is not None:
+            v = servo.status()
+            if v is not None:
+                self._servo_status = v
+            self.servo_report = servo.ch.read_extras() or self.servo_report
+        v = self._servo_status
+        if v is not None:
+            from bridge.control.slave import SlaveMode
+
+            out.update(
+                {
+                    "servo_state": STATE_NAMES[int(v[0])],
+                    "f_e": v[1],
+                    "k": v[2],
+                    "segment": v[3],
+                    "episode": v[4],
+                    "holding": bool(v[5]),
+                    "mode": SlaveMode(int(v[6])).name,
+                    "watchdog": {"tripped": bool(v[8]), "events": v[9], "scale": v[10]},
+                    "stale": v[11],
+                    "t0_ns": v[12] or None,
+                    "ring_dropped": v[15],
+                }
+            )
+        rep = dict(self.servo_report)
+        if "limits" in rep:
+            out["limits"] = rep.pop("limits")
+        out["servo"] = rep
+
+    def _master_tripped(self) -> bool:
+        if self.servo is not None:
+            v = self.servo.status()
+            return bool(v[8]) if v is not None else False
+        return self.wd.tripped
+
+    def _next_seq(self) -> int:
+        if self.servo is not None:
+            v = self.servo.status()
+            if v is not None:
+                return int(v[7]) + 1
+        return self.ctrl.seq + 1
+
+    def _on_paired(self, boot: int, next_seq: int) -> None:
+        self.inbox.pair(boot, next_seq)
+        if self.servo is not None:
+            self.servo.clear()
+
     def _run(self, stop: threading.Event) -> dict:
+        if self.cfg.slave.isolation == "process":
+            return self._run_process(stop)
         cfg = self.cfg
         robot, sensor = self.make_devices()
         try:
@@ -101,9 +166,9 @@ class SlaveService(ServiceBase):
                     self.boot,
                     cfg.control.scheme.value,
                     self.params_digest,
-                    peer_alive=lambda: not self.wd.tripped,
-                    on_paired=self.inbox.pair,
-                    next_seq=lambda: self.ctrl.seq + 1,
+                    peer_alive=lambda: not self._master_tripped(),
+                    on_paired=self._on_paired,
+                    next_seq=self._next_seq,
                     auth_request=self.auth("pair-request"),
                     auth_reply=self.auth("pair-reply"),
                 )
@@ -128,6 +193,166 @@ class SlaveService(ServiceBase):
         finally:
             self.state = "stopped"
         return self.finish()
+
+    def _run_process(self, stop: threading.Event) -> dict:
+        """The run with the loop in the servo process: start it (it opens the robot and the
+        sensor), then Zenoh and the pairing server, go; then relay messages in and records
+        out (and send telemetry) until the servo ends."""
+        cfg = self.cfg
+        servo = self.servo = Servo(
+            "slave", slave_layout(), cfg, self.boot, self.make_devices, self._on_rows
+        )
+        self.loop = LoopView(cfg.slave.rate_hz)  # type: ignore[assignment]
+        self.inbox.listeners.append(servo.offer)
+        self._tele_every = max(1, int(round(cfg.slave.rate_hz / cfg.slave.telemetry_hz)))
+        self._tele_auth = self.auth("telemetry")
+        try:
+            servo.wait_ready()
+            with Endpoint(
+                self.role,
+                cfg.transport,
+                f"ammt/{cfg.transport.pair}/s2m/state",
+                cfg.link,
+                self.status,
+                seed=cfg.sim.seed + 1,
+            ) as ep:
+                self.endpoint = ep
+                self.last_pump = ep.pump
+                ep.refuse_if_running("slave")
+                self._tele = control_publisher(ep.session, ep.keys.telemetry)
+                self.pairing = PairingServer(
+                    ep.session,
+                    ep.keys.root,
+                    self.boot,
+                    cfg.control.scheme.value,
+                    self.params_digest,
+                    peer_alive=lambda: not self._master_tripped(),
+                    on_paired=self._on_paired,
+                    next_seq=self._next_seq,
+                    auth_request=self.auth("pair-request"),
+                    auth_reply=self.auth("pair-reply"),
+                )
+                try:
+                    ep.subscribe(ep.keys.m2s, self.inbox.on_sample)
+                    self._watch_master(ep)
+                    if self.slog is not None:
+                        self.slog.rec.metadata("link", ep.pump.settings.as_dict())
+                    self.state = "running"
+                    servo.go()
+                    log.info(
+                        "ready on ammt/%s (%s, %g Hz in servo process %d, link %s)",
+                        cfg.transport.pair,
+                        cfg.control.scheme.value,
+                        cfg.slave.rate_hz,
+                        servo.pid,
+                        ep.pump.settings.as_dict(),
+                    )
+                    servo.wait(stop)
+                    if self._silent_since is not None:  # its line not logged yet
+                        self._log_silent(cfg.watchdog.timeout_ms)
+                        self._silent_since = None
+                finally:
+                    self.pairing.undeclare()
+                    self._tele.undeclare()
+                    sub = getattr(self, "_master_token_sub", None)
+                    if sub is not None:
+                        sub.undeclare()
+                    self.endpoint = None
+            self._servo_overlay({})
+            if servo.error is not None:
+                raise ServoError(servo.error)
+            log.info("the servo ended: %s", self.servo_report.get("end", "?"))
+        finally:
+            self.state = "stopped"
+            self._servo_overlay({})
+            self.servo = None  # status queries from now on: the last figures read
+            servo.close()
+            self.loop.end()  # type: ignore[attr-defined]
+        return self.finish()
+
+    def _on_rows(self, rows: list) -> None:
+        """The servo's rows (on the drain thread): sign, submit and log each period's
+        message, log its tick record, log the master's silence, send telemetry, keep the
+        series."""
+        from bridge.control.station import SlaveTick
+
+        cfg = self.cfg
+        ep = self.endpoint
+        n = cfg.control.normal
+        t_ns, late, over = [], [], []
+        for vals, payload in rows:
+            t = vals[0]
+            tk = SlaveTick(
+                t,
+                vals[1:4],
+                vals[4],
+                vals[5],
+                vals[6],
+                vals[7],
+                vals[8:11],
+                vals[11],
+                vals[12],
+                vals[13],
+                vals[14],
+            )
+            if self._rows_seen == 0:  # the box is around where the robot started
+                self.t0_ns = t
+                self.log_limits(cfg.limits.make(self.f_target, tk.p_s, n), tk.p_s)
+            if ep is not None:
+                self.publish_encoded(ep, t, tk, payload, vals[17])
+            if tk.holding:
+                if not self._was_holding:
+                    self._silent_since = t
+                if self._silent_since is not None and (
+                    self.master_left or t - self._silent_since >= self.SILENT_LOG_DELAY_NS
+                ):
+                    self._log_silent(cfg.watchdog.timeout_ms)
+                    self._silent_since = None
+            elif self._was_holding:
+                if self._silent_since is not None:
+                    self._log_silent(cfg.watchdog.timeout_ms)
+                    self._silent_since = None
+                log.info("master is back")
+            self._was_holding = tk.holding
+            if self._rows_seen % self._tele_every == 0 and ep is not None:
+                self._telemetry(t, tk)
+            self.rows.append(
+                (
+                    (t - self.t0_ns) * 1e-9,
+                    along(n, tk.p_s),
+                    along(n, tk.x_sd),
+                    tk.f_e,
+                    tk.mode,
+                    tk.k,
+                    tk.segment,
+                    tk.holding,
+                )
+            )
+            self._rows_seen += 1
+            t_ns.append(t)
+            late.append(vals[15])
+            over.append(vals[16])
+        self.loop.add(t_ns, late, over)  # type: ignore[attr-defined]
+
+    def _telemetry(self, now: int, tk) -> None:
+        stats = self.inbox.stats()
+        ls = self.loop.stats()
+        v = self._servo_status
+        t_msg = SlaveTelemetry(
+            self.telemetry_sent + 1,
+            now,
+            ls["rate_hz"],
+            ls.get("lateness_us_p99", 0.0),
+            stats["rejected_total"],
+            tk.holding if v is None else bool(v[8]),
+            stats["delay_ms_p50"] or 0.0,
+            self.boot,
+        )
+        payload = t_msg.to_wire()
+        self._tele.put(payload if self._tele_auth is None else self._tele_auth.sign(payload))
+        self.telemetry_sent += 1
+        if self.slog is not None:
+            self.slog.tx("/s2m/telemetry", now, payload, t_msg.seq)
 
     _silent_since: int | None = None
     """When the watchdog tripped, while its line is not logged yet."""

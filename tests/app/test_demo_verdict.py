@@ -153,3 +153,39 @@ def test_the_closing_lines_point_at_the_report_and_end_with_the_verdict(tmp_path
     lines = closing_lines(s)
     assert f"ammt report {tmp_path / 'master.mcap'} -o {tmp_path / 'report'}" in lines[-2]
     assert lines[-1].startswith("demo: timing WARN: master rate 700 Hz")
+
+
+def test_overruns_over_a_tenth_of_a_percent_warn_and_the_worst_second_is_reported():
+    ms, ss = summaries()
+    ms["loop"].update(
+        overruns=60,
+        run={"overrun_fraction": 60 / 40_000},
+        worst_second={
+            "t_s": 7.0,
+            "ticks": 3990,
+            "overruns": 40,
+            "lateness_us_p50": 2.0,
+            "lateness_us_p99": 310.0,
+            "lateness_us_max": 9000.0,
+        },
+    )
+    ms["isolation"] = "process"
+    ms["servo"] = {"sched": "SCHED_FIFO 80", "affinity": "CPU 1 of 2", "pid": 5, "end": "x"}
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert s["verdict"] == "WARN"
+    assert any("overruns 0.15% of periods > 0.1%" in r for r in s["verdict_reasons"])
+    assert s["master_worst_second"] == {
+        "t_s": 7.0,
+        "lateness_us_p50": 2.0,
+        "lateness_us_p99": 310.0,
+        "lateness_us_max": 9000.0,
+        "overruns": 40,
+    }
+    assert s["master_isolation"] == "process"
+    assert s["master_servo"] == {"sched": "SCHED_FIFO 80", "affinity": "CPU 1 of 2"}
+    ms["loop"]["run"] = {"overrun_fraction": 0.0005}
+    ms["loop"]["overruns"] = 20
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert s["verdict"] == "OK"
+    line = verdict_line(s)
+    assert "20 overruns" in line and "worst second p99 0.31 ms" in line

@@ -57,6 +57,18 @@ LEGIT: set[tuple[str, str, str]] = {
     # the contact normal's first component (the others 0, 1): still a direction
     *(("control", "normal", v) for v in ("-1", "0", "1e300")),
     ("sim", "delay_ms", "0"),  # ammt sim: no delay
+    # the servo process (issue 14): priority 0 is "no SCHED_FIFO", CPU -1 the last one,
+    # CPU 0 the first, no spin under SCHED_FIFO
+    *(
+        (t, k, v)
+        for t in ("master", "slave")
+        for k, v in (
+            ("servo_rt_priority", "0"),
+            ("servo_cpu", "-1"),
+            ("servo_cpu", "0"),
+            ("fifo_spin_us", "0"),
+        )
+    ),
 }
 
 SIM_TABLES: dict[str, type] = {"sim": SimConfig, "control": ControlParams}

@@ -52,7 +52,13 @@ def test_a_device_side_force_off_commands_the_slave_no_force(tmp_path):
     ep = f"tcp/127.0.0.1:{port}"
     overrides = {"transport": {"pair": pair}, "link": {"delay_ms": 10.0}}
     s_cfg = registry.load_config(
-        SlaveServiceConfig, None, {**overrides, "transport": {"pair": pair, "listen": [ep]}}
+        SlaveServiceConfig,
+        None,
+        {
+            **overrides,
+            "transport": {"pair": pair, "listen": [ep]},
+            "slave": {"isolation": "thread"},  # its factory is a lambda: not for a spawn
+        },
     )
     m_cfg = registry.load_config(
         MasterServiceConfig,
@@ -60,7 +66,8 @@ def test_a_device_side_force_off_commands_the_slave_no_force(tmp_path):
         {
             **overrides,
             "transport": {"pair": pair, "connect": [ep]},
-            "master": {"duration_s": 14.0},
+            # the wrapped device is made here (an Event in it): it stays in this process
+            "master": {"duration_s": 14.0, "isolation": "thread"},
         },
     )
     dev = ForcesGoOff(registry.make_haptic(m_cfg.device, registry.sim_context(m_cfg)))

@@ -325,3 +325,23 @@ def test_a_second_slave_is_refused_and_a_replayed_slave_log_is_ignored(pair_fact
     m = run_to_end(pair)
     assert m["stable"] and m["task_completed"] and m["max_force_jump_N"] < 1e-9
     assert slave_f_e(pair).max() < F_BOUND
+
+
+def test_a_killed_master_servo_ends_the_run_and_the_slave_holds(pair_factory):
+    """kill -9 of the master's servo process (its haptic loop) mid-contact: the master's
+    network process ends the run with one line naming the servo, exit 1; the slave, sent
+    nothing more, holds."""
+    pair = pair_factory(delay_ms=20.0, duration_s=16.0)
+    pair.start_slave()
+    pair.start_master()
+    st = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
+    assert st["isolation"] == "process"
+    os.kill(st["servo"]["pid"], signal.SIGKILL)
+    assert pair.wait_master(30) == 1
+    log = (pair.tmp / "master.log").read_text()
+    assert "ammt master: the servo process" in log and "killed by signal 9" in log, log[-2000:]
+    time.sleep(0.3)
+    st = pair.status("slave")
+    assert st["holding"] and st["watchdog"]["tripped"]
+    assert st["f_e"] < F_BOUND
+    assert pair.stop("slave") == 0

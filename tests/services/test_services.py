@@ -158,6 +158,11 @@ def test_malformed_input_is_rejected_counted_and_harmless(pair_factory):
     time.sleep(0.5)
     master = pair.status("master")
     slave = pair.status("slave")
+    # the haptic loop runs in its servo process; both loops report the run and the worst
+    # second (issue 14)
+    assert master["isolation"] == "process" and master["servo"]["pid"] > 0, master
+    for st in (master, slave):
+        assert st["loop"]["run"]["ticks"] > 0 and st["loop"]["worst_second"]["ticks"] > 0
     assert master["s2m"]["rejected_total"] == 5 * len(s2m_bad), master["s2m"]
     assert slave["m2s"]["rejected_total"] == 5 * len(m2s_bad), slave["m2s"]
     kinds = {"undecodable", "size", "shape", "type", "version", "range", "nonfinite"}

@@ -1,0 +1,503 @@
+"""The servo process (`bridge.services.servo`): its shared-memory slots and ring, the loop
+statistics, and its faults: the servo killed, the network process killed or stopped while
+the servo renders a force (the force must ramp to zero, the device's forces go off, the
+servo exit), a device that fails to open, a factory that cannot be pickled.
+
+The network side here is this module's `Network` (the test process, or a subprocess that
+is killed); the device is `PressingDevice`, which writes every force and enable to a file,
+so what the servo did stays readable after the processes are gone."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge.services import servo as sv
+from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+from bridge.services.loop import LoopStats
+from bridge.wire.messages import MasterToSlave, SlaveToMaster
+from devices.interfaces import DeviceError, ForceSensor, HapticDevice, Robot
+
+HERE = Path(__file__).resolve().parent
+SLAVE_BOOT = 77
+
+
+# ---------------------------------------------------------------- shared memory, unit
+
+
+def test_seqlock_round_trip_and_a_writer_stopped_mid_write():
+    buf = memoryview(bytearray(64))
+    a = sv.Seqlock(buf, 0, "qd")
+    assert a.read() == (0, 0.0)
+    a.write(5, 2.5)
+    b = sv.Seqlock(buf, 0, "qd")  # another process's view of the same bytes
+    assert b.read() == (5, 2.5)
+    sv._SEQ.pack_into(buf, 0, sv._SEQ.unpack_from(buf, 0)[0] + 1)  # odd: mid-write
+    assert b.read() is None
+
+
+def test_ring_keeps_order_across_the_wrap_and_drops_when_full():
+    cap = 8
+    ring = sv.RowRing(memoryview(bytearray(sv.RowRing.HEADER + cap * 64)), 0, "qd", cap, 16)
+    got: list = []
+    for i in range(20):
+        assert ring.push((i, i * 0.5), bytes([i]) * (i % 3))
+        if i % 3 == 2:
+            got += ring.pop_all()
+    got += ring.pop_all()
+    assert [v for v, _ in got] == [(i, i * 0.5) for i in range(20)]
+    assert [p for _, p in got] == [bytes([i]) * (i % 3) for i in range(20)]
+    for i in range(cap):
+        assert ring.push((i, 0.0))
+    assert not ring.push((99, 0.0))
+    assert ring.dropped == 1
+    assert len(ring.pop_all()) == cap
+    with pytest.raises(ValueError):
+        ring.push((1, 1.0), b"x" * 17)
+
+
+def test_message_slot_round_trip():
+    slot = sv.MessageSlot(SlaveToMaster)
+    m = SlaveToMaster(3, 123, 800.0, 2, 1, True, -0.001, 2.5, (0.1, 0.2, -0.3), 2, 9, 8, 7)
+    import struct
+
+    packed = struct.pack("<" + slot.fmt, *slot.flatten(m))
+    assert slot.build(struct.unpack("<" + slot.fmt, packed)) == m
+
+
+# ---------------------------------------------------------------- loop statistics
+
+
+def test_loop_stats_whole_run_and_worst_second():
+    period = 1_000_000
+    rng = np.random.default_rng(0)
+    n = 5500
+    t = 10**9 + np.arange(n, dtype=np.int64) * period
+    lat = rng.integers(0, 20_000, n)
+    lat[2000:3000] += 100_000  # second 2 is the worst: 100 us more
+    over = np.zeros(n, dtype=np.int64)
+    over[4500:] = 3  # three overruns in second 4
+    s = LoopStats(period)
+    for i in range(0, n, 333):  # batches that cross windows
+        s.add(t[i : i + 333], lat[i : i + 333], over[i : i + 333])
+    out = s.summary()
+    run, worst = out["run"], out["worst_second"]
+    assert run["ticks"] == n and run["overruns"] == 3
+    assert run["overrun_fraction"] == pytest.approx(3 / (n + 3))
+    # the histogram's percentiles to its 1-us bin (rounded up)
+    for q, key in ((50, "lateness_us_p50"), (99, "lateness_us_p99")):
+        exact = np.percentile(lat, q) / 1e3
+        assert exact - 1.0 <= run[key] <= exact + 1.0
+    assert run["lateness_us_max"] == lat.max() / 1e3
+    assert run["overruns_max_per_s"] == 3
+    # the overruns of second 4 rank before the lateness of second 2
+    assert worst["t_s"] == 4.0 and worst["ticks"] == 1000 and worst["overruns"] == 3
+    assert worst["lateness_us_p99"] == pytest.approx(np.percentile(lat[4000:5000], 99) / 1e3)
+
+
+def test_without_overruns_the_highest_p99_is_the_worst_second():
+    period = 1_000_000
+    rng = np.random.default_rng(1)
+    lat = rng.integers(0, 20_000, 4000)
+    lat[1000:2000] += 100_000
+    s = LoopStats(period)
+    s.add(10**9 + np.arange(4000, dtype=np.int64) * period, lat, np.zeros(4000))
+    w = s.summary()["worst_second"]
+    assert w["t_s"] == 1.0 and w["overruns"] == 0
+    assert w["lateness_us_p99"] == pytest.approx(np.percentile(lat[1000:2000], 99) / 1e3)
+
+
+def test_a_short_run_has_its_open_window_as_worst():
+    s = LoopStats(1_000_000)
+    s.add([10, 1_000_010], [5000, 7000], [0, 0])
+    w = s.summary()["worst_second"]
+    assert w is not None and w["ticks"] == 2
+
+
+# ---------------------------------------------------------------- processes
+
+
+class PressingDevice(HapticDevice):
+    """A handle pressed down at 20 mm/s (so the adaptive model's force grows) that writes
+    `f <normal force>` per tick, `enable 0/1` and `close` to `record`."""
+
+    def __init__(self, record: str, fail_open: bool = False) -> None:
+        self.record = record
+        self.fail_open = fail_open
+        self.t0: int | None = None
+        self.p = (0.0, 0.0, 0.0)
+
+    def open(self) -> None:
+        if self.fail_open:
+            raise DeviceError("no such device: the test's")
+        self.fh = open(self.record, "a", buffering=1)  # noqa: SIM115
+
+    def close(self) -> None:
+        if not self.fh.closed:
+            self.fh.write("close\n")
+            self.fh.close()
+
+    def poll(self, t_ns: int) -> None:
+        self.t0 = self.t0 or t_ns
+        self.p = (0.0, 0.0, -min(0.02 * (t_ns - self.t0) * 1e-9, 0.02))
+
+    def position(self):
+        return self.p
+
+    def velocity(self):
+        return (0.0, 0.0, -0.02)
+
+    def set_force(self, f) -> None:
+        self.fh.write(f"f {f[2]:.6f}\n")
+
+    def enable_force(self, on: bool) -> None:
+        self.fh.write(f"enable {int(on)}\n")
+
+
+def make_pressing(record: str, fail_open: bool = False) -> PressingDevice:
+    return PressingDevice(record, fail_open)
+
+
+def config() -> MasterServiceConfig:
+    cfg = MasterServiceConfig()
+    # no SCHED_FIFO, no pinning: the test machine is shared
+    cfg.master.servo_rt_priority = 0
+    cfg.master.servo_cpu = -2
+    return cfg
+
+
+class Network:
+    """The network side of a servo without Zenoh: starts it, then offers a pressing slave's
+    messages every millisecond (a contact with a stiffness estimate)."""
+
+    def __init__(self, record: str, fail_open: bool = False) -> None:
+        import functools
+
+        self.rows: list = []
+        self.servo = sv.Servo(
+            "master",
+            sv.master_layout(),
+            config(),
+            1234,
+            functools.partial(make_pressing, record, fail_open),
+            self.rows.extend,
+        )
+        self.stop = threading.Event()
+        self._feeder: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.servo.wait_ready(60.0)
+        self.servo.go()
+        self._feeder = threading.Thread(target=self._feed, daemon=True)
+        self._feeder.start()
+
+    def _feed(self) -> None:
+        seq = 0
+        while not self.stop.is_set():
+            seq += 1
+            now = time.monotonic_ns()
+            m = SlaveToMaster(seq, now, 800.0, 1, 1, True, 0.0, 2.0, (0, 0, -0.004), 2, SLAVE_BOOT)
+            self.servo.offer(m, now)
+            time.sleep(0.001)
+
+    def f_m(self) -> float:
+        v = self.servo.status()
+        return 0.0 if v is None else v[1]
+
+
+def run_network(record: str) -> None:
+    """A network process for the kill and stall tests (run as a subprocess): prints the
+    servo's pid once it renders more than 1 N, then feeds until killed."""
+    net = Network(record)
+    net.start()
+    t_end = time.monotonic() + 30
+    while net.f_m() < 1.0 and time.monotonic() < t_end:
+        time.sleep(0.01)
+    print(f"pressing {net.servo.pid} {net.f_m():.3f}", flush=True)
+    while True:
+        time.sleep(1.0)
+
+
+def forces(record: Path) -> tuple[list[float], list[str]]:
+    lines = record.read_text().splitlines()
+    return [float(x.split()[1]) for x in lines if x.startswith("f ")], lines
+
+
+def gone(pid: int) -> bool:
+    """Ended (a zombie whose parent died counts: it runs no more)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
+
+
+@pytest.fixture
+def network_proc(tmp_path):
+    procs: list[subprocess.Popen] = []
+
+    def start(record: Path) -> tuple[subprocess.Popen, int]:
+        code = (
+            f"import sys; sys.path.insert(0, {str(HERE)!r}); "
+            f"from test_servo import run_network; run_network({str(record)!r})"
+        )
+        p = subprocess.Popen(
+            [sys.executable, "-c", code],
+            stdout=subprocess.PIPE,
+            stderr=open(tmp_path / "network.log", "w"),  # noqa: SIM115
+            text=True,
+            cwd=tmp_path,
+        )
+        procs.append(p)
+        line = p.stdout.readline() if p.stdout else ""
+        assert line.startswith("pressing"), (line, (tmp_path / "network.log").read_text())
+        return p, int(line.split()[1])
+
+    yield start
+    for p in procs:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGCONT)
+            p.kill()
+            p.wait(10)
+
+
+def _wait_gone(pid: int, timeout_s: float) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if gone(pid):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _assert_ramped_to_zero(record: Path, n_before: int) -> None:
+    """Pressing before the fault; after it, the force rises at most until the silence is
+    seen (the watchdog's 50 ms, as for a silent slave), then ramps down (over its 50 ms:
+    tens of ticks of falling force, not a step) to zero, and the forces go off."""
+    f, lines = forces(record)
+    assert max(f[:n_before]) > 1.0  # it was pressing
+    assert f[-1] == 0.0
+    assert "enable 0" in lines and lines[-1] == "close"
+    after = np.array(f[n_before:])
+    peak = int(np.argmax(after))
+    down = after[peak:]
+    last = int(np.flatnonzero(down > 0)[-1]) + 1 if np.any(down > 0) else 0
+    ramp = down[:last]
+    assert np.all(np.diff(ramp) <= 1e-9)  # falling all the way
+    assert len(ramp) >= 30  # a ramp of 50 ticks at 1 kHz (a step would be 1)
+    # the whole of it within a second of servo periods: silence seen, ramped, stopped
+    assert peak + last < 1000
+
+
+@pytest.mark.slow
+def test_network_killed_the_servo_ramps_to_zero_and_exits(tmp_path, network_proc):
+    record = tmp_path / "device.txt"
+    proc, servo_pid = network_proc(record)
+    n_before = len(forces(record)[0])
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+    # watchdog timeout 50 ms + ramp 50 ms; the servo ends at once when its parent is gone
+    assert _wait_gone(servo_pid, 10.0)
+    _assert_ramped_to_zero(record, n_before)
+    log = (tmp_path / "network.log").read_text()
+    assert "servo stopped: the network process is gone; forces off" in log
+
+
+@pytest.mark.slow
+def test_network_stalled_the_servo_ramps_to_zero_and_exits(tmp_path, network_proc):
+    record = tmp_path / "device.txt"
+    proc, servo_pid = network_proc(record)
+    n_before = len(forces(record)[0])
+    os.kill(proc.pid, signal.SIGSTOP)
+    try:
+        # a stale heartbeat: silence after 50 ms, zero after 100 ms, the end after 0.6 s
+        assert _wait_gone(servo_pid, 10.0)
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+    _assert_ramped_to_zero(record, n_before)
+    log = (tmp_path / "network.log").read_text()
+    assert "servo stopped: the network process was silent for" in log
+
+
+@pytest.mark.slow
+def test_servo_killed_the_network_ends_with_an_error(tmp_path):
+    record = tmp_path / "device.txt"
+    net = Network(str(record))
+    try:
+        net.start()
+        t_end = time.monotonic() + 30
+        while not net.rows and time.monotonic() < t_end:
+            time.sleep(0.01)
+        os.kill(net.servo.pid, signal.SIGKILL)
+        stop = threading.Event()
+        timer = threading.Timer(20.0, stop.set)
+        timer.start()
+        net.servo.wait(stop)
+        timer.cancel()
+        assert not stop.is_set()  # it ended by itself
+        assert net.servo.error is not None and "signal 9" in net.servo.error
+        assert net.rows  # what came before the death was handed over
+    finally:
+        net.stop.set()
+        net.servo.close()
+
+
+@pytest.mark.slow
+def test_stop_turns_the_forces_off_and_reports_finished(tmp_path):
+    record = tmp_path / "device.txt"
+    net = Network(str(record))
+    try:
+        net.start()
+        t_end = time.monotonic() + 30
+        while net.f_m() < 1.0 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        net.servo.stop()
+        assert net.servo.state() == sv.FINISHED
+        assert net.servo.error is None
+        extras = net.servo.ch.read_extras()
+        assert extras["end"] == "stopped by the network process"
+        assert "sched" in extras and "affinity" in extras
+        # every row the servo pushed was drained: ticks are contiguous in time
+        t = np.array([v[0] for v, _ in net.rows])
+        assert len(t) > 10 and np.all(np.diff(t) > 0)
+        sent = [v[27] for v, p in net.rows if p]
+        assert sent == list(range(1, len(sent) + 1))  # every message, in order
+    finally:
+        net.stop.set()
+        net.servo.close()
+    f, lines = forces(record)
+    assert max(f) > 1.0 and f[-1] == 0.0 and lines[-2:] == ["enable 0", "close"]
+
+
+@pytest.mark.slow
+def test_a_device_that_fails_to_open_is_reported(tmp_path):
+    net = Network(str(tmp_path / "device.txt"), fail_open=True)
+    try:
+        with pytest.raises(sv.ServoError, match="no such device: the test's"):
+            net.servo.wait_ready(60.0)
+    finally:
+        net.servo.close()
+
+
+def test_a_factory_that_cannot_be_pickled_names_the_thread_isolation(tmp_path):
+    dev = PressingDevice(str(tmp_path / "d.txt"))
+    with pytest.raises(sv.ServoError, match='isolation = "thread"'):
+        sv.Servo("master", sv.master_layout(), config(), 1, lambda: dev, list)
+
+
+# ---------------------------------------------------------------- the slave's servo
+
+
+class RecordingRobot(Robot):
+    """A robot that goes where it is told and writes `cmd <z>`, `hold`, `close`."""
+
+    def __init__(self, record: str) -> None:
+        self.record = record
+        self.p = (0.0, 0.0, 0.0)
+
+    def open(self) -> None:
+        self.fh = open(self.record, "a", buffering=1)  # noqa: SIM115
+
+    def close(self) -> None:
+        if not self.fh.closed:
+            self.fh.write("close\n")
+            self.fh.close()
+
+    def position(self):
+        return self.p
+
+    def velocity(self):
+        return (0.0, 0.0, 0.0)
+
+    def command(self, x_sd) -> None:
+        self.p = tuple(x_sd)
+        self.fh.write(f"cmd {x_sd[2]:.6f}\n")
+
+    def hold(self) -> None:
+        self.fh.write("hold\n")
+
+
+class NoForce(ForceSensor):
+    def open(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def read(self):
+        return (0.0, 0.0, 0.0)
+
+    def bias(self) -> None:
+        pass
+
+
+def make_slave_devices(record: str) -> tuple[RecordingRobot, NoForce]:
+    return RecordingRobot(record), NoForce()
+
+
+def run_slave_network(record: str) -> None:
+    """The slave's network side (a subprocess): a master's messages every millisecond, the
+    handle moving down; prints the servo's pid once the robot has followed."""
+    import functools
+
+    cfg = SlaveServiceConfig()
+    cfg.slave.servo_rt_priority, cfg.slave.servo_cpu = 0, -2
+    servo = sv.Servo(
+        "slave",
+        sv.slave_layout(),
+        cfg,
+        4321,
+        functools.partial(make_slave_devices, record),
+        lambda rows: None,
+    )
+    servo.wait_ready(60.0)
+    servo.go()
+    seq = 0
+    t0 = time.monotonic_ns()
+    while True:
+        seq += 1
+        now = time.monotonic_ns()
+        z = -0.005 * (now - t0) * 1e-9
+        servo.offer(MasterToSlave(seq, now, (0, 0, z), (0, 0, -0.005), 0.0, False, 99), now)
+        if seq == 500:
+            print(f"following {servo.pid}", flush=True)
+        time.sleep(0.001)
+
+
+@pytest.mark.slow
+def test_slave_network_killed_the_robot_holds_and_the_servo_exits(tmp_path):
+    record = tmp_path / "robot.txt"
+    code = (
+        f"import sys; sys.path.insert(0, {str(HERE)!r}); "
+        f"from test_servo import run_slave_network; run_slave_network({str(record)!r})"
+    )
+    with open(tmp_path / "network.log", "w") as err:
+        p = subprocess.Popen(
+            [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=err, text=True
+        )
+    try:
+        line = p.stdout.readline() if p.stdout else ""
+        assert line.startswith("following"), (line, (tmp_path / "network.log").read_text())
+        servo_pid = int(line.split()[1])
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(10)
+        assert _wait_gone(servo_pid, 10.0)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+    lines = record.read_text().splitlines()
+    cmds = [float(x.split()[1]) for x in lines if x.startswith("cmd ")]
+    assert len(cmds) > 100 and min(cmds) < cmds[0]  # it followed the master down
+    assert "hold" in lines and lines[-1] == "close"
+    # once it held for the silence, nothing more was commanded
+    first_hold = lines.index("hold")
+    assert not any(x.startswith("cmd ") for x in lines[first_hold:])
