@@ -9,6 +9,7 @@ import time
 
 from bridge.control.master import MasterController
 from bridge.control.params import ControlParams
+from bridge.control.station import MasterTick
 from bridge.logs.session import SessionLog
 from bridge.logs.writer import Recorder
 from bridge.services.loop import PeriodicLoop
@@ -47,8 +48,7 @@ def run_master_loop(
             slog.tx("/m2s/state", now, payload, out.seq)
             slog.tick(
                 "/master/tick",
-                now,
-                (
+                MasterTick(
                     now,
                     p,
                     v,
