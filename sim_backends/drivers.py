@@ -85,16 +85,20 @@ class SimHapticStation(HapticDevice):
         if t is None:
             self.t_ns = self.next_plan_ns = t_ns
             return
-        dev, op, m_h = self.device, self.operator, self.subject.hand_mass
-        f_felt = dev.f[2] if dev.enabled else 0.0
+        dev, op = self.device, self.operator
+        hand = op.s
         while t < t_ns:
             step = t_ns - t
             if step > HAPTIC_SUBSTEP_NS:
                 step = HAPTIC_SUBSTEP_NS
             if t >= self.next_plan_ns:
-                op.plan(t, dev.p, self.f_shown, f_felt)
+                # the force felt is the one set before this poll (nothing sets it during one)
+                op.plan(t, dev.p, self.f_shown, dev.f[2] if dev.enabled else 0.0)
                 self.next_plan_ns += 1_000_000
-            dev.advance(step * 1e-9, op.hand_force(dev.p, dev.v), m_h)
+            # advance(dt, op.hand_force(dev.p, dev.v), hand mass), in one call
+            dev.advance_held(
+                step * 1e-9, op.p_hd, hand.hand_stiffness, hand.hand_damping, hand.hand_mass
+            )
             t += step
         self.t_ns = t
 
@@ -109,13 +113,15 @@ class SimWorld:
         self.t_ns: int | None = None
 
     def advance(self, t_ns: int) -> None:
-        if self.t_ns is None:
-            self.t_ns = t_ns
+        t = t_ns if self.t_ns is None else self.t_ns
         r = self.robot
-        while self.t_ns < t_ns:
-            step = min(ROBOT_SUBSTEP_NS, t_ns - self.t_ns)
+        while t < t_ns:
+            step = t_ns - t
+            if step > ROBOT_SUBSTEP_NS:
+                step = ROBOT_SUBSTEP_NS
             r.advance(step * 1e-9)
-            self.t_ns += step
+            t += step
+        self.t_ns = t
         self.sensor.measure(t_ns, self.env.force(r.p, r.v))
 
 

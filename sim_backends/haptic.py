@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from devices.interfaces import HapticDevice, Vec3
 
+_ZERO: Vec3 = (0.0, 0.0, 0.0)
+
 
 class SimHapticDevice(HapticDevice):
     def __init__(
@@ -48,10 +50,30 @@ class SimHapticDevice(HapticDevice):
         """Physics step (semi-implicit Euler) under the hand force f_h and the set force."""
         m = self.mass + extra_mass
         b = self.damping
-        f = self.f if self.enabled else (0.0, 0.0, 0.0)
-        v, p = self.v, self.p
-        vx = v[0] + (f_h[0] + f[0] - b * v[0]) / m * dt
-        vy = v[1] + (f_h[1] + f[1] - b * v[1]) / m * dt
-        vz = v[2] + (f_h[2] + f[2] - b * v[2]) / m * dt
+        fx, fy, fz = self.f if self.enabled else _ZERO
+        hx, hy, hz = f_h
+        vx, vy, vz = self.v
+        px, py, pz = self.p
+        vx += (hx + fx - b * vx) / m * dt
+        vy += (hy + fy - b * vy) / m * dt
+        vz += (hz + fz - b * vz) / m * dt
         self.v = (vx, vy, vz)
-        self.p = (p[0] + vx * dt, p[1] + vy * dt, p[2] + vz * dt)
+        self.p = (px + vx * dt, py + vy * dt, pz + vz * dt)
+
+    def advance_held(self, dt: float, p_hd: Vec3, k_h: float, b_h: float, m_h: float) -> None:
+        """`advance` with the hand of `sim_backends.operator` holding the handle: the hand
+        force f_h = k_h (p_hd - p) - b_h v (`SimOperator.hand_force`) at the state the step
+        starts from, and the hand's mass m_h. The same floats as
+        `advance(dt, operator.hand_force(p, v), m_h)` in one call, for the loop that runs
+        it every sample (tests/sim_backends checks the two agree bit for bit)."""
+        m = self.mass + m_h
+        b = self.damping
+        fx, fy, fz = self.f if self.enabled else _ZERO
+        hx, hy, hz = p_hd
+        vx, vy, vz = self.v
+        px, py, pz = self.p
+        vx += (k_h * (hx - px) - b_h * vx + fx - b * vx) / m * dt
+        vy += (k_h * (hy - py) - b_h * vy + fy - b * vy) / m * dt
+        vz += (k_h * (hz - pz) - b_h * vz + fz - b * vz) / m * dt
+        self.v = (vx, vy, vz)
+        self.p = (px + vx * dt, py + vy * dt, pz + vz * dt)

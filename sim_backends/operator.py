@@ -34,6 +34,17 @@ from bridge.wire.units import MM, NS_PER_S
 
 Vec3 = tuple[float, float, float]
 
+# The phases as module constants: the planner compares them every millisecond of simulated
+# time, and reading an Enum member through its class costs about 0.1 us in CPython 3.11.
+_APPROACH, _PRESS, _HOLD, _SLIDE, _RELEASE, _DONE = (
+    Phase.APPROACH,
+    Phase.PRESS,
+    Phase.HOLD,
+    Phase.SLIDE,
+    Phase.RELEASE,
+    Phase.DONE,
+)
+
 
 @dataclass(slots=True)
 class Subject:
@@ -97,7 +108,8 @@ class SimOperator:
         self.task = task
         self.plan_dt = plan_dt
         self.p_hd: Vec3 = task.start
-        self.phase = Phase.APPROACH
+        self.phase = _APPROACH
+        self._window_phase = _SLIDE if task.slide_to is not None else _HOLD
         self.hold_until_ns: int | None = None
         self.settle_until_ns: int | None = None
         n = int(math.ceil(max(subject.visual_delay, subject.proprio_delay) / plan_dt)) + 2
@@ -108,17 +120,17 @@ class SimOperator:
         self._lag_p = int(round(subject.proprio_delay / plan_dt))
 
     def hand_force(self, p_m: Vec3, v_m: Vec3) -> Vec3:
-        k, b, hd = self.s.hand_stiffness, self.s.hand_damping, self.p_hd
-        return (
-            k * (hd[0] - p_m[0]) - b * v_m[0],
-            k * (hd[1] - p_m[1]) - b * v_m[1],
-            k * (hd[2] - p_m[2]) - b * v_m[2],
-        )
+        s = self.s
+        k, b = s.hand_stiffness, s.hand_damping
+        hx, hy, hz = self.p_hd
+        px, py, pz = p_m
+        vx, vy, vz = v_m
+        return (k * (hx - px) - b * vx, k * (hy - py) - b * vy, k * (hz - pz) - b * vz)
 
     @property
     def in_task_window(self) -> bool:
         """The samples the task's metrics are computed over (the hold, or the slide)."""
-        return self.phase is (Phase.SLIDE if self.task.slide_to is not None else Phase.HOLD)
+        return self.phase is self._window_phase
 
     def plan(self, t_ns: int, p_m: Vec3, f_seen: float, f_felt: float) -> None:
         """Perceive (f_seen: the displayed f_e; f_felt: the rendered force, both now) and
@@ -133,33 +145,33 @@ class SimOperator:
         s, dt, task = self.s, self.plan_dt, self.task
         x, y, z = self.p_hd
         ph = self.phase
-        if ph is Phase.APPROACH:
+        if ph is _APPROACH:
             z -= s.v_approach * dt
             if seen > 0.25 or felt > 0.25:
-                self.phase = Phase.PRESS
-        elif ph in (Phase.PRESS, Phase.HOLD, Phase.SLIDE):
+                self.phase = _PRESS
+        elif ph is _PRESS or ph is _HOLD or ph is _SLIDE:
             v = s.gain * (task.f_target - seen)
             z -= min(max(v, -s.v_reg_max), s.v_reg_max) * dt
-            if ph is Phase.PRESS and seen >= 0.9 * task.f_target:
-                self.phase = Phase.HOLD
+            if ph is _PRESS and seen >= 0.9 * task.f_target:
+                self.phase = _HOLD
                 self.hold_until_ns = t_ns + int(s.hold_s * NS_PER_S)
                 self.settle_until_ns = t_ns + NS_PER_S
-            elif ph is Phase.HOLD:
+            elif ph is _HOLD:
                 # both set on entering HOLD
                 assert self.settle_until_ns is not None and self.hold_until_ns is not None
                 if task.slide_to is not None:
                     if t_ns >= self.settle_until_ns:
-                        self.phase = Phase.SLIDE
+                        self.phase = _SLIDE
                 elif t_ns >= self.hold_until_ns:
-                    self.phase = Phase.RELEASE
-            elif ph is Phase.SLIDE:
+                    self.phase = _RELEASE
+            elif ph is _SLIDE:
                 x += s.v_slide * dt
-                assert task.slide_to is not None  # only a slide task enters SLIDE
+                assert task.slide_to is not None  # only a slide task enters _SLIDE
                 if p_m[0] >= task.slide_to:
-                    self.phase = Phase.RELEASE
-        elif ph is Phase.RELEASE:
+                    self.phase = _RELEASE
+        elif ph is _RELEASE:
             z += s.v_release * dt
             if z >= task.start[2]:
                 z = task.start[2]
-                self.phase = Phase.DONE
+                self.phase = _DONE
         self.p_hd = (x, y, z)

@@ -46,12 +46,13 @@ class SimRobot(Robot):
 
     def advance(self, dt: float) -> None:
         """Physics step of one control period."""
-        p, c = self.p, self.cmd
+        px, py, pz = self.p
+        cx, cy, cz = self.cmd
         a = 1.0 / self.lag_s
-        vx, vy, vz = (c[0] - p[0]) * a, (c[1] - p[1]) * a, (c[2] - p[2]) * a
+        vx, vy, vz = (cx - px) * a, (cy - py) * a, (cz - pz) * a
         s = math.sqrt(vx * vx + vy * vy + vz * vz)
         if s > self.v_max:
             r = self.v_max / s
             vx, vy, vz = vx * r, vy * r, vz * r
         self.v = (vx, vy, vz)
-        self.p = (p[0] + vx * dt, p[1] + vy * dt, p[2] + vz * dt)
+        self.p = (px + vx * dt, py + vy * dt, pz + vz * dt)

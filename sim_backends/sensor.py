@@ -31,7 +31,7 @@ class SimForceSensor(ForceSensor):
         self.true: Vec3 = (0.0, 0.0, 0.0)
         self.sample: Vec3 = bias
         self.next_ns = 0
-        self._noise = np.empty((0, 3))
+        self._noise: list[list[float]] = []
         self._i = 0
         self.is_open = False
 
@@ -41,30 +41,29 @@ class SimForceSensor(ForceSensor):
     def close(self) -> None:
         self.is_open = False
 
-    def _draw(self) -> tuple[float, float, float]:
+    def _draw(self) -> list[float]:
         if self._i >= len(self._noise):
-            self._noise = self.rng.standard_normal((4096, 3)) * self.noise_std
+            # drawn in blocks, kept as Python floats (the same values, cheaper to read)
+            self._noise = (self.rng.standard_normal((4096, 3)) * self.noise_std).tolist()
             self._i = 0
         n = self._noise[self._i]
         self._i += 1
-        return float(n[0]), float(n[1]), float(n[2])
+        return n
 
     def measure(self, t_ns: int, f_true: Vec3) -> None:
         """Physics step: the true force at time t (the sensor samples if a sample is due)."""
         self.true = f_true
         if t_ns >= self.next_ns:
             self.next_ns = t_ns + self.period_ns
-            n = self._draw()
-            b = self.bias_true
-            self.sample = (
-                f_true[0] + b[0] + n[0],
-                f_true[1] + b[1] + n[1],
-                f_true[2] + b[2] + n[2],
-            )
+            nx, ny, nz = self._draw()
+            fx, fy, fz = f_true
+            bx, by, bz = self.bias_true
+            self.sample = (fx + bx + nx, fy + by + ny, fz + bz + nz)
 
     def read(self) -> Vec3:
-        s, z = self.sample, self.tare
-        return (s[0] - z[0], s[1] - z[1], s[2] - z[2])
+        sx, sy, sz = self.sample
+        zx, zy, zz = self.tare
+        return (sx - zx, sy - zy, sz - zz)
 
     def bias(self) -> None:
         self.tare = self.sample

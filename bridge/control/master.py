@@ -18,7 +18,7 @@ from bridge.control.force_models import (
     rate_limit,
 )
 from bridge.control.limits import ModelRateLimit, SafetyLimits, StiffnessLimit
-from bridge.control.params import ControlParams, Scheme
+from bridge.control.params import ControlParams, Scheme, along_fn
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
 
@@ -33,6 +33,11 @@ class MasterMode(IntEnum):
     IDLE = 0
     """No model: the master renders no force."""
     RENDERING = 1
+
+
+_MODE_OF_ACTIVE = (MasterMode.IDLE, MasterMode.RENDERING)
+"""The mode by `model.active` (False, True), read once here: an Enum member read through its
+class costs about 0.1 us in CPython 3.11, and the mode is recorded every period."""
 
 
 class MasterController:
@@ -50,6 +55,7 @@ class MasterController:
         self.peer_boot: int | None = None
         self.dt = dt
         self.n = params.normal
+        self._along = along_fn(self.n)
         s = params.scheme
         self.model: ForceModel = (
             AdaptiveSpring()
@@ -78,7 +84,7 @@ class MasterController:
 
     @property
     def mode(self) -> MasterMode:
-        return MasterMode.RENDERING if self.model.active else MasterMode.IDLE
+        return _MODE_OF_ACTIVE[self.model.active]
 
     def _render(self, f_model: float) -> float:
         # a contact only pushes; safety cap
@@ -132,9 +138,8 @@ class MasterController:
     def step(self, p_m: Vec3, v_m: Vec3, msg: SlaveToMaster | None) -> Vec3:
         """Inputs: device position and velocity, the latest slave message (or None).
         Returns the force vector for the device (N)."""
-        n = self.n
-        x_m = n[0] * p_m[0] + n[1] * p_m[1] + n[2] * p_m[2]
-        self.v_n = n[0] * v_m[0] + n[1] * v_m[1] + n[2] * v_m[2]
+        x_m = self._along(p_m)
+        self.v_n = self._along(v_m)
         self.x_m, self.p_m, self.v_m = x_m, p_m, v_m
         self.jump = self.reset_jump = None
         if msg is not None:
@@ -160,12 +165,12 @@ class MasterController:
                         self.jump = d
                     else:
                         self.reset_jump = d
-        f_md = self.model.force(x_m)
-        self.f_md = f_md
+        f_md = self.f_md = self.model.force(x_m)
         f = self._render(f_md)
         if self.model_rate is not None:
             f = self.model_rate.step(f, self.dt)
         self.f_m = f
+        n = self.n
         return (f * n[0], f * n[1], f * n[2])
 
     def message(self, t_ns: int, scale: float = 1.0) -> MasterToSlave:

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
+from functools import partial
+from operator import itemgetter
 
 from bridge.wire.units import K_F_FORCE_GAIN, K_RLS_INITIAL, RLS_FORGETTING
 
@@ -99,6 +102,25 @@ class ControlParams:
 def along(normal: tuple[float, float, float], p: tuple[float, float, float]) -> float:
     """Normal coordinate of a 3-vector."""
     return normal[0] * p[0] + normal[1] * p[1] + normal[2] * p[2]
+
+
+_AXES = {(1.0, 0.0, 0.0): 0, (0.0, 1.0, 0.0): 1, (0.0, 0.0, 1.0): 2}
+
+
+def along_fn(normal: tuple[float, float, float]) -> Callable[[tuple[float, float, float]], float]:
+    """`along` with `normal` bound, for loops that take the coordinate every period.
+
+    Along a world axis (+x, +y, +z; the tasks' normal is +z) it is that component itself,
+    read without the three products: for every finite vector the same float as the dot
+    product (0 * p_x + 0 * p_y + p_z is p_z), but for the sign of a zero component, which
+    the dot product may turn from -0.0 into 0.0 and this keeps; a non-finite component
+    off the axis, which would make the dot product NaN, does not reach it. Any other normal
+    gets `along` itself.
+    """
+    axis = _AXES.get(normal)
+    if axis is None:
+        return partial(along, normal)
+    return itemgetter(axis)
 
 
 def with_normal(

@@ -27,7 +27,7 @@ from enum import IntEnum
 from bridge.control.estimators import ForgettingRLS, SegmentStiffnessEstimator
 from bridge.control.force_control import AdaptiveForceController
 from bridge.control.limits import ForceCommandLimit, SafetyLimits, WorkspaceLimit
-from bridge.control.params import ControlParams, Scheme, along, with_normal
+from bridge.control.params import ControlParams, Scheme, along_fn, with_normal
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
 MAX_DT_PERIODS = 5
@@ -41,6 +41,17 @@ class SlaveMode(IntEnum):
     HOLD_RELEASE = 3
     TRACK = 4
     """Previous MMT / direct: always tracking the master position."""
+
+
+# The modes as module constants: the controller compares them every period, and reading an
+# Enum member through its class costs about 0.1 us in CPython 3.11.
+_FREE, _HOLD_CONTACT, _FORCE, _HOLD_RELEASE, _TRACK = (
+    SlaveMode.FREE,
+    SlaveMode.HOLD_CONTACT,
+    SlaveMode.FORCE,
+    SlaveMode.HOLD_RELEASE,
+    SlaveMode.TRACK,
+)
 
 
 class SlaveController:
@@ -58,9 +69,10 @@ class SlaveController:
         self.p = params
         self.boot = boot
         self.n = params.normal
+        self._along = along_fn(self.n)
         self.dt = dt
         self.adaptive = params.scheme is Scheme.ADAPTIVE
-        self.mode = SlaveMode.FREE if self.adaptive else SlaveMode.TRACK
+        self.mode = _FREE if self.adaptive else _TRACK
         self.seg = SegmentStiffnessEstimator(params.f_sn, params.k_min, params.k_max)
         self.rls = ForgettingRLS(
             params.k0, params.rls_lambda, k_min=params.k_min, k_max=params.k_max
@@ -136,11 +148,11 @@ class SlaveController:
         self.t_last_ns = t_ns
         self._receive(msg)
         self.p_s, self.f_e = p_s, f_e
-        x_s = along(self.n, p_s)
+        x_s = self._along(p_s)
         master = self.master
         if self._resume:
             self._resume = False
-            if self.mode is SlaveMode.FORCE and master is not None:
+            if self.mode is _FORCE and master is not None:
                 self._start_force(x_s, f_e, master.f_md)
         if master is None:  # nothing commanded yet: stay where we are
             if self.p_cmd is None:
@@ -160,8 +172,8 @@ class SlaveController:
     ) -> Vec3:
         p = self.p
         mode = self.mode
-        x_sd = along(self.n, master.x_m)
-        if mode is SlaveMode.FREE:
+        x_sd = self._along(master.x_m)
+        if mode is _FREE:
             if not self.armed:
                 self.armed = f_e < 0.5 * p.f_sn
             elif not self.seg.active:
@@ -176,31 +188,31 @@ class SlaveController:
                 k = self.seg.step(x_s, f_e)
                 if k is not None:
                     self._new_k(k)
-                    self.mode = SlaveMode.HOLD_CONTACT
+                    self.mode = _HOLD_CONTACT
                     self.x_hold = p_s
                     self.fc.rls.reset()
                     self.contact = True
                     return p_s
             return master.x_m
-        if mode is SlaveMode.HOLD_CONTACT:
+        if mode is _HOLD_CONTACT:
             k = self.seg.step(x_s, f_e)
             if k is not None:
                 self._new_k(k)
             if master.rendering and master.f_md >= f_e:
-                self.mode = SlaveMode.FORCE
+                self.mode = _FORCE
                 self._start_force(x_s, f_e, master.f_md)
             elif x_sd >= x_s + p.reach_tol:  # operator withdrew without pressing
-                self._leave_contact(SlaveMode.FREE)
+                self._leave_contact(_FREE)
                 return master.x_m
             else:
                 assert self.x_hold is not None  # set on entering HOLD_CONTACT
                 return self.x_hold
-        if self.mode is SlaveMode.FORCE:
+        if self.mode is _FORCE:
             k = self.seg.step(x_s, f_e)
             if k is not None:
                 self._new_k(k)
             if f_e <= p.f_sn:
-                self._leave_contact(SlaveMode.HOLD_RELEASE)
+                self._leave_contact(_HOLD_RELEASE)
                 self.x_hold = p_s
                 return p_s
             f_sd = master.f_md if self.f_limit is None else self.f_limit.step(master.f_md, dt)
@@ -208,7 +220,7 @@ class SlaveController:
             return with_normal(self.n, master.x_m, x_n)
         # HOLD_RELEASE
         if x_sd >= x_s - p.reach_tol:
-            self.mode = SlaveMode.FREE
+            self.mode = _FREE
             return master.x_m
         assert self.x_hold is not None  # set on entering HOLD_RELEASE
         return self.x_hold

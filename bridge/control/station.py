@@ -188,7 +188,8 @@ class MasterStation:
 class SlaveStation:
     """The slave's period: `tick` steps the controller, or, while the master is silent,
     holds (the controller only observes, and the position command is where the robot is),
-    and sends the slave's state every `send_every`-th period.
+    sends the slave's state every `send_every`-th period and returns the record (`step`
+    does the same but for the record).
 
     After `tick`: `sent` is the s2m message of this period (or None), `holding` whether the
     robot holds for the master's silence."""
@@ -206,17 +207,18 @@ class SlaveStation:
         """As `MasterStation.echo`."""
         self.ticks = 0
 
-    def tick(
+    def step(
         self,
         t_ns: int,
         p_s: Vec3,
         f_e: float,
         msg: MasterToSlave | None,
         master_silent: bool = False,
-        f_e_true: float = math.nan,
         arrival_ns: int | None = None,
-    ) -> SlaveTick:
-        """One period and its record; `arrival_ns` as in `MasterStation.step`."""
+    ) -> Vec3:
+        """The period's work without its record (the simulator without a log); returns the
+        position command x_sd. `tick` is this plus the record; `arrival_ns` as in
+        `MasterStation.step`."""
         c = self.ctrl
         if msg is not None:
             self.echo = (msg.t_send_ns, t_ns if arrival_ns is None else arrival_ns)
@@ -233,6 +235,21 @@ class SlaveStation:
         else:
             self.sent = None
         self.ticks += 1
+        return x_sd
+
+    def tick(
+        self,
+        t_ns: int,
+        p_s: Vec3,
+        f_e: float,
+        msg: MasterToSlave | None,
+        master_silent: bool = False,
+        f_e_true: float = math.nan,
+        arrival_ns: int | None = None,
+    ) -> SlaveTick:
+        """One period (`step`) and its record."""
+        x_sd = self.step(t_ns, p_s, f_e, msg, master_silent, arrival_ns)
+        c = self.ctrl
         return SlaveTick(
             t_ns,
             p_s,

@@ -11,15 +11,19 @@ from the seed, and nothing reads the wall clock except the real-time-factor meas
 from __future__ import annotations
 
 import dataclasses
+import functools
+import gc
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ParamSpec, TypeVar
 
 import numpy as np
 
 from bridge.control.metrics import Metrics, compute_metrics
-from bridge.control.params import ControlParams, Scheme, along
+from bridge.control.params import ControlParams, Scheme, along_fn
 from bridge.control.station import MasterStation, SlaveStation
 from bridge.control.tasks import TASKS, Phase
 from bridge.wire.link import LinkSettings, LinkShim
@@ -170,10 +174,10 @@ def _open_log(
     path, cfg: SimConfig, params: ControlParams, dt_m: float, dt_s: float, m2s_every: int
 ):
     from bridge import __version__
-    from bridge.logs.session import SessionLog, control_metadata, jsonable
+    from bridge.logs.session import SessionLog, WireBytes, control_metadata, jsonable
     from bridge.logs.writer import Recorder
 
-    rec = Recorder(path, clock_offset_ns=0)
+    rec = Recorder(path, clock_offset_ns=0, threaded=False)  # one thread: no GIL fight
     rec.metadata("clock", {"log_time": "virtual time of the simulator, ns from 0"})
     rec.metadata(
         "run",
@@ -193,9 +197,46 @@ def _open_log(
     )
     control_metadata(rec, "master", params, dt_m, 0, send_every=m2s_every)
     control_metadata(rec, "slave", params, dt_s, 0, send_every=1)
-    return rec, SessionLog(rec, "master"), SessionLog(rec, "slave")
+    wire = WireBytes()  # the links carry objects: each is encoded once, when sent
+    return rec, SessionLog(rec, "master", wire), SessionLog(rec, "slave", wire)
 
 
+_NEVER = 2**63
+_NONE_DUE: list[SlaveToMaster] = []  # the master's messages when it skips the pop; only read
+
+
+def _due_ns(link: LinkShim) -> int:
+    """When `link` next has a message due (`_NEVER`: none). Until then a pop returns nothing
+    and changes nothing that a later send or pop would see (`LinkShim.next_due_ns` is
+    exact), so the master's 4 kHz body pops only from then on."""
+    t = link.next_due_ns()
+    return _NEVER if t is None else t
+
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+def _collector_paused(fn: Callable[_P, _R]) -> Callable[_P, _R]:
+    """`fn` with Python's cyclic garbage collector paused, and restored after (also on an
+    error). A run allocates millions of short-lived tuples, floats and messages and makes no
+    reference cycles: reference counting frees them all, and the collector, triggered by
+    the allocations, would only walk the young ones again and again (about 4 % of a run)."""
+
+    @functools.wraps(fn)
+    def paused(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        was_enabled = gc.isenabled()
+        gc.disable()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            if was_enabled:
+                gc.enable()
+
+    return paused
+
+
+@_collector_paused
 def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
     """Run one session. With `log_path`, also write an MCAP log of every exchange and each
     controller's inputs and outputs (the services' log format, in virtual time)."""
@@ -226,8 +267,7 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
     link = (cfg.link or LinkSettings()).replace(delay_ms=cfg.delay_ms)
     m2s: LinkShim[MasterToSlave] = LinkShim(link, seed=int(seeds[2].generate_state(1)[0]))
     s2m: LinkShim[SlaveToMaster] = LinkShim(link, seed=int(seeds[3].generate_state(1)[0]))
-    n = params.normal
-    tan = (1.0, 0.0, 0.0)
+    x_of, x_tan_of = along_fn(params.normal), along_fn((1.0, 0.0, 0.0))
 
     rec = log_m = log_s = None
     if log_path is not None:
@@ -239,6 +279,10 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
     station.enable_force(True)
     operator = station.operator
     bot = world.robot
+    dev = station.device
+    # bound once: the master's body runs these every tick
+    poll, master_step, set_force = station.poll, master_st.step, dev.set_force
+    s2m_due = _due_ns(s2m)
 
     rows: list[tuple] = []
     f_e_true = 0.0
@@ -251,27 +295,35 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
             world.advance(t_slave)
             due_s = m2s.pop_due(t_slave)
             msg_s = newest(due_s) if due_s else None
-            f_e_true = along(n, world.sensor.true)
-            p_s, f_n = bot.p, along(n, sensor.read())
-            stk = slave_st.tick(t_slave, p_s, f_n, msg_s, f_e_true=f_e_true)
-            robot.command(stk.x_sd)
+            f_e_true = x_of(world.sensor.true)
+            p_s, f_n = bot.p, x_of(sensor.read())
+            if log_s is not None:
+                stk = slave_st.tick(t_slave, p_s, f_n, msg_s, f_e_true=f_e_true)
+                x_sd = stk.x_sd
+            else:
+                x_sd = slave_st.step(t_slave, p_s, f_n, msg_s)
+            robot.command(x_sd)
             out_s = slave_st.sent
             if out_s is not None:
                 s2m.send(t_slave, out_s)
+                s2m_due = _due_ns(s2m)
             if log_s is not None:
                 for m_s in due_s:
-                    log_s.rx("/m2s/state", t_slave, m_s.to_wire(), m_s)
+                    log_s.rx_msg("/m2s/state", t_slave, m_s)
                 if out_s is not None:
-                    log_s.tx("/s2m/state", t_slave, out_s.to_wire(), out_s.seq)
+                    log_s.tx_msg("/s2m/state", t_slave, out_s)
                 log_s.tick("/slave/tick", stk)
             t_slave += dt_s_ns
             continue
-        station.poll(t_master)
-        due = s2m.pop_due(t_master)
-        msg = newest(due) if due else None
-        if msg is not None:
-            station.show(msg.f_e)
-        dev = station.device
+        poll(t_master)
+        if t_master >= s2m_due:
+            due = s2m.pop_due(t_master)
+            s2m_due = _due_ns(s2m)
+            msg = newest(due)
+            if msg is not None:
+                station.show(msg.f_e)
+        else:
+            due, msg = _NONE_DUE, None
         p_m, v_m = dev.p, dev.v
         if log_m is not None:
             mtk = master_st.tick(
@@ -279,16 +331,16 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
             )
             e_m = mtk.E_m
         else:
-            e_m = master_st.step(t_master, p_m, v_m, msg)
-        dev.set_force(master_st.force)
+            e_m = master_step(t_master, p_m, v_m, msg)
+        set_force(master_st.force)
         if log_m is not None:
             for m in due:
-                log_m.rx("/s2m/state", t_master, m.to_wire(), m)
+                log_m.rx_msg("/s2m/state", t_master, m)
         out = master_st.sent
         if out is not None:
             m2s.send(t_master, out)
             if log_m is not None:
-                log_m.tx("/m2s/state", t_master, out.to_wire(), out.seq)
+                log_m.tx_msg("/m2s/state", t_master, out)
         if log_m is not None:
             log_m.tick("/master/tick", mtk)
         if i_m % rec_every == 0:
@@ -298,9 +350,9 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
                 (
                     t_master * 1e-9,
                     master.x_m,
-                    along(n, p_s),
-                    along(tan, p_m),
-                    along(tan, p_s),
+                    x_of(p_s),
+                    x_tan_of(p_m),
+                    x_tan_of(p_s),
                     master.f_m,
                     master.f_md,
                     slave.f_e,
@@ -316,11 +368,11 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
             )
         i_m += 1
         t_master += dt_m_ns
+    if rec is not None:
+        rec.close()  # the last batches and chunk count in the run's wall time
     wall = time.perf_counter() - wall0
     for d in (station, robot, sensor):
         d.close()
-    if rec is not None:
-        rec.close()
 
     arr = np.array(rows, dtype=float)
     series = {name: arr[:, i] for i, name in enumerate(COLUMNS)}

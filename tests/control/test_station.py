@@ -89,3 +89,31 @@ def test_tick_schema_is_generated_from_the_record():
         assert [n for n, _ in TICKS[topic]] == names
         title, schema = tick_schema(topic)
         assert all(f'"title": "{n}"' in schema.decode() for n in names)
+
+
+@pytest.mark.parametrize("scheme", list(Scheme))
+def test_slave_step_is_tick_without_the_record(scheme):
+    """Through free motion, contact, force control, release and a silence of the master:
+    `step` commands, sends and leaves the controller exactly as `tick` does."""
+    a = SlaveStation(ControlParams(scheme=scheme), 1 / 450)
+    b = SlaveStation(ControlParams(scheme=scheme), 1 / 450)
+    modes = set()
+    for i in range(600):
+        t = i * 2_222_222
+        depth = max(0.0, min(i - 20, 420 - i) * 8e-5)  # into a 0.025 N/mm^2 object and out
+        p_s = (0.0, 0.0, -depth)
+        f_e = 2.5e4 * depth * depth + 1e-3 * math.sin(i)
+        msg = MasterToSlave(i + 1, t, (0.0, 0.0, -1.1 * depth), V0, min(6.0, 0.03 * i), i > 50)
+        taken = msg if i % 3 else None
+        silent = 300 <= i < 320
+        x_sd = a.step(t, p_s, f_e, taken, master_silent=silent)
+        tk = b.tick(t, p_s, f_e, taken, master_silent=silent)
+        assert x_sd == tk.x_sd and a.holding == b.holding == silent
+        assert (a.sent is None) == (b.sent is None)
+        if a.sent is not None:
+            assert b.sent is not None and a.sent.to_wire() == b.sent.to_wire()
+        modes.add(int(a.ctrl.mode))
+    assert a.ctrl.episode == b.ctrl.episode >= 1 and a.ctrl.segment == b.ctrl.segment > 0
+    assert (a.ctrl.mode, a.ctrl.k, a.ctrl.f_e) == (b.ctrl.mode, b.ctrl.k, b.ctrl.f_e)
+    if scheme is Scheme.ADAPTIVE:
+        assert modes == {0, 1, 2, 3}  # free, hold, force control, release

@@ -169,3 +169,35 @@ def test_config_file_sets_subject_fields(tmp_path):
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert s["seed"] == 4 and s["duration_s"] == 3.0
+
+
+def test_simulate_pauses_the_garbage_collector_and_restores_it(monkeypatch):
+    import gc
+
+    import bridge.sim.simulator as simulator
+
+    seen: list[bool] = []
+    metrics = simulator.compute_metrics
+
+    def spy(*args, **kwargs):
+        seen.append(gc.isenabled())
+        return metrics(*args, **kwargs)
+
+    monkeypatch.setattr(simulator, "compute_metrics", spy)
+    assert gc.isenabled()
+    simulate(SimConfig(duration_s=0.05))
+    assert seen == [False] and gc.isenabled()  # paused during the run, on again after
+    gc.disable()
+    try:
+        simulate(SimConfig(duration_s=0.05))
+        assert not gc.isenabled()  # a caller's own pause is left as it was
+    finally:
+        gc.enable()
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(simulator, "compute_metrics", boom)
+    with pytest.raises(RuntimeError):
+        simulate(SimConfig(duration_s=0.05))
+    assert gc.isenabled()  # restored on an error too

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from bridge.control.tasks import PressTask
 from devices.interfaces import ForceSensor, HapticDevice, Robot
 from sim_backends.environments import (
     ENVIRONMENTS,
@@ -18,7 +22,7 @@ from sim_backends.environments import (
     make_environment,
 )
 from sim_backends.haptic import SimHapticDevice
-from sim_backends.operator import Subject
+from sim_backends.operator import SimOperator, Subject
 from sim_backends.robot import SimRobot
 from sim_backends.sensor import SimForceSensor
 
@@ -28,6 +32,10 @@ ZERO = (0.0, 0.0, 0.0)
 
 def norm(v):
     return math.sqrt(sum(c * c for c in v))
+
+
+def bits(x: float) -> bytes:
+    return struct.pack("<d", x)
 
 
 # ------------------------------------------------------------------------------ environments
@@ -243,6 +251,39 @@ def test_haptic_context_manager_disables_on_exception():
     assert dev.f == ZERO
 
 
+HAND = st.floats(min_value=-0.2, max_value=0.2)
+SPEED = st.floats(min_value=-2.0, max_value=2.0)
+VEC = st.tuples(HAND, HAND, HAND)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    p=VEC,
+    v=st.tuples(SPEED, SPEED, SPEED),
+    p_hd=VEC,
+    f=st.tuples(*[st.floats(min_value=-20.0, max_value=20.0)] * 3),
+    enabled=st.booleans(),
+    dt=st.sampled_from([250e-6, 1e-3, 37e-6]),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_haptic_advance_held_is_advance_under_the_hand_force(p, v, p_hd, f, enabled, dt, seed):
+    """The station's one-call step is the device's step under the operator's hand force,
+    bit for bit (the simulator's results rest on it)."""
+    subject = Subject.sample(np.random.default_rng(seed))
+    op = SimOperator(subject, PressTask())
+    op.p_hd = p_hd
+    a, b = SimHapticDevice(p0=p), SimHapticDevice(p0=p)
+    for dev in (a, b):
+        dev.v = v
+        dev.enable_force(enabled)
+        dev.set_force(f)
+    for _ in range(3):
+        a.advance(dt, op.hand_force(a.p, a.v), subject.hand_mass)
+        b.advance_held(dt, p_hd, subject.hand_stiffness, subject.hand_damping, subject.hand_mass)
+        assert (a.p, a.v) == (b.p, b.v)
+        assert [bits(c) for c in a.p + a.v] == [bits(c) for c in b.p + b.v]
+
+
 # ------------------------------------------------------------------------------ force sensor
 
 
@@ -285,6 +326,20 @@ def test_sensor_noise_is_seeded():
 
     assert readings(3) == readings(3)
     assert readings(3) != readings(4)
+
+
+def test_sensor_noise_is_the_generators_blocks():
+    """Each sample's noise is the next row of `standard_normal((4096, 3)) * noise_std` drawn
+    from the sensor's generator, a block at a time (the simulator's results rest on it)."""
+    sigma, bias = 0.01, (0.3, -0.2, 0.5)
+    s = SimForceSensor(np.random.default_rng(11), noise_std=sigma, bias=bias)
+    rng = np.random.default_rng(11)
+    blocks = np.concatenate([rng.standard_normal((4096, 3)) * sigma for _ in range(2)])
+    for i in range(5000):  # into the second block
+        s.measure(i * 1_000_000, (0.0, 0.0, 1.5))
+        n = blocks[i]
+        assert s.sample == (0.0 + bias[0] + n[0], 0.0 + bias[1] + n[1], 1.5 + bias[2] + n[2])
+        assert all(type(c) is float for c in s.sample)
 
 
 def test_sensor_samples_and_holds_at_its_rate():

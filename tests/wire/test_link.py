@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bridge.net.transport import ShimPump, parse_link_query
 from bridge.wire.link import JITTER_DISTRIBUTIONS, LinkSettings, LinkShim
@@ -502,6 +504,55 @@ def test_pop_due_before_anything_is_due():
     assert shim.next_due_ns() == 10 * MS
     assert shim.pop_due(10 * MS) == ["x"]
     assert shim.counters()["in_flight"] == 0
+
+
+LINKS = st.builds(
+    LinkSettings,
+    delay_ms=st.sampled_from([0.0, 0.3, 5.0]),
+    jitter_ms=st.sampled_from([0.0, 0.5, 3.0]),
+    jitter_dist=st.sampled_from(JITTER_DISTRIBUTIONS),
+    jitter_corr=st.sampled_from([0.0, 0.6]),
+    loss=st.sampled_from([0.0, 0.2]),
+    loss_corr=st.sampled_from([0.0, 0.5]),
+    duplicate=st.sampled_from([0.0, 0.3]),
+    reorder=st.sampled_from([0.0, 0.2]),
+    rate_kbps=st.sampled_from([0.0, 300.0]),
+    queue_limit=st.sampled_from([3, 100_000]),
+    max_queue_ms=st.sampled_from([0.5, 50.0]),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    link=LINKS,
+    seed=st.integers(0, 2**32 - 1),
+    sends=st.lists(st.tuples(st.integers(1, 8), st.integers(20, 200)), max_size=120),
+)
+def test_popping_only_from_the_next_due_time_changes_nothing(link, seed, sends):
+    """The simulator's master pops only once `next_due_ns()` has come (caching it after
+    every send and pop): the same messages at the same polls, and the same counters, as
+    popping at every poll."""
+    every: LinkShim = LinkShim(link, seed=seed)
+    lazy: LinkShim = LinkShim(link, seed=seed)
+    got_every: list[tuple[int, object]] = []
+    got_lazy: list[tuple[int, object]] = []
+    due = math.inf
+    t = 0
+    for i, (gap, size) in enumerate(sends):
+        for _ in range(gap):  # polls every 0.25 ms between sends
+            t += 250_000
+            got_every.extend((t, m) for m in every.pop_due(t))
+            if t >= due:
+                got_lazy.extend((t, m) for m in lazy.pop_due(t))
+                nxt = lazy.next_due_ns()
+                due = math.inf if nxt is None else nxt
+        every.send(t, i, size=size)
+        lazy.send(t, i, size=size)
+        nxt = lazy.next_due_ns()
+        due = math.inf if nxt is None else nxt
+    assert got_lazy == got_every
+    assert lazy.counters() == every.counters()
+    assert drain(lazy) == drain(every)
 
 
 def test_same_seed_same_schedule():
