@@ -237,9 +237,15 @@ def _collector_paused(fn: Callable[_P, _R]) -> Callable[_P, _R]:
 
 
 @_collector_paused
-def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
+def simulate(
+    cfg: SimConfig,
+    log_path: str | Path | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> SimResult:
     """Run one session. With `log_path`, also write an MCAP log of every exchange and each
-    controller's inputs and outputs (the services' log format, in virtual time)."""
+    controller's inputs and outputs (the services' log format, in virtual time).
+    `progress`, when given, is called with the simulated time (s) once per simulated second
+    and at the end (a progress bar's hook; it does not change the run)."""
     params = cfg.params or ControlParams(scheme=cfg.scheme)
     if params.scheme is not cfg.scheme:
         params = dataclasses.replace(params, scheme=cfg.scheme)
@@ -285,6 +291,8 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
     s2m_due = _due_ns(s2m)
 
     rows: list[tuple] = []
+    # past the end when nobody listens: one integer comparison a tick either way
+    next_report_ns = NS_PER_S if progress is not None else end_ns + 1
     f_e_true = 0.0
     t_master = 0
     t_slave = 0
@@ -315,6 +323,10 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
                 log_s.tick("/slave/tick", stk)
             t_slave += dt_s_ns
             continue
+        if t_master >= next_report_ns:
+            assert progress is not None
+            progress(t_master * 1e-9)
+            next_report_ns += NS_PER_S
         poll(t_master)
         if t_master >= s2m_due:
             due = s2m.pop_due(t_master)
@@ -368,6 +380,8 @@ def simulate(cfg: SimConfig, log_path: str | Path | None = None) -> SimResult:
             )
         i_m += 1
         t_master += dt_m_ns
+    if progress is not None:
+        progress(end_ns * 1e-9)
     if rec is not None:
         rec.close()  # the last batches and chunk count in the run's wall time
     wall = time.perf_counter() - wall0

@@ -201,3 +201,14 @@ def test_simulate_pauses_the_garbage_collector_and_restores_it(monkeypatch):
     with pytest.raises(RuntimeError):
         simulate(SimConfig(duration_s=0.05))
     assert gc.isenabled()  # restored on an error too
+
+
+def test_progress_hook_sees_each_simulated_second_and_changes_nothing():
+    cfg = SimConfig(scheme="adaptive", task="press", delay_ms=50.0, duration_s=3.5, seed=2)
+    seen: list[float] = []
+    with_hook = simulate(cfg, progress=seen.append)
+    without = simulate(cfg)
+    assert seen == [1.0, 2.0, 3.0, 3.5]
+    for name, col in without.series.items():
+        np.testing.assert_array_equal(with_hook.series[name], col, err_msg=name)
+    assert with_hook.metrics.as_dict() == without.metrics.as_dict()

@@ -84,6 +84,32 @@ def sim_config(args: argparse.Namespace, flags: dict[str, str]) -> SimConfig:
     )
 
 
+class _SimBar:
+    """A tqdm bar of simulated seconds on stderr (`enabled`, else nothing)."""
+
+    def __init__(self, total_s: float, enabled: bool) -> None:
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=total_s,
+                desc="sim",
+                file=sys.stderr,
+                bar_format="{desc}: {bar}| {n:.0f}/{total:.0f} simulated s [{elapsed}]",
+                leave=False,
+                delay=2,
+            )
+
+    def at(self, t_s: float) -> None:
+        if self.bar is not None:
+            self.bar.update(min(t_s, self.bar.total) - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     cfg = sim_config(args, SIM_FLAGS)
     if not args.json:
@@ -94,12 +120,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
         )
     with output_dir("sim", args.out) as out:
         log_path = None if args.no_log else Path(args.log) if args.log else out / "run.mcap"
+        # a bar of simulated seconds, on a terminal only and after 2 s (a short run shows none)
+        bar = _SimBar(cfg.duration_s or 0.0, enabled=sys.stderr.isatty())
         try:
-            result = simulate(cfg, log_path=log_path)
+            result = simulate(cfg, log_path=log_path, progress=bar.at)
         except BaseException:
             if log_path is not None and log_path.is_file() and log_path.stat().st_size == 0:
                 log_path.unlink()
             raise
+        finally:
+            bar.close()
         write_csv(result, out / "series.csv")
         write_summary(result, out / "summary.json")
         wrote = ["series.csv", "summary.json"]
