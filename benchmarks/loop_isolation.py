@@ -6,7 +6,8 @@
    servo process, `bridge.services.servo`), at 1 kHz and 4 kHz, alternating thread and
    process so machine noise hits both alike. For each: the master's lateness p50/p99/max
    over the whole run, its overrun fraction (of periods), the worst second (the 1-s window
-   with the highest lateness p99) and what the servo was granted (SCHED_FIFO, CPU).
+   with the most overruns, then the highest lateness p99) and what the servo was granted
+   (SCHED_FIFO, CPU).
 2. The transport part of benchmarks/latency.py: raw zenoh-python against the services'
    path, with and without the MAC, at p50 (target: services + MAC <= 1.3x raw).
 
