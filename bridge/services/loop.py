@@ -269,3 +269,46 @@ def exact_run(out: dict[str, Any], lat_us: npt.NDArray[np.float64], window: int 
         run["percentiles"] = "exact"
     elif run:
         run["percentiles"] = "1-us histogram"
+
+
+class MasterForceGate:
+    """The master's scale on its rendered force each period: the arrival watchdog's ramp
+    (`bridge.control.watchdog`), and zero while the device has its forces off (a force the
+    operator no longer feels is never commanded at the slave either). Each change is logged
+    once. One implementation for the loop in the service's process and in the servo's."""
+
+    def __init__(self, wd: Any, timeout_ms: float, ramp_ms: float, resume_ms: float, log: Any):
+        self.wd = wd
+        self.timeout_ms, self.ramp_ms, self.resume_ms = timeout_ms, ramp_ms, resume_ms
+        self.log = log
+        self.forces_off = False
+
+    def scale(
+        self, now: int, last_arrival_ns: int | None, forces_enabled: bool, quiet: bool = False
+    ) -> float:
+        """This period's scale. `last_arrival_ns`: the last accepted message's arrival (None:
+        none, or the network side is gone); `quiet`: the watchdog's change is not logged
+        (the caller has said why already)."""
+        wd = self.wd
+        was_tripped = wd.tripped
+        s = wd.step(now, last_arrival_ns)
+        if not forces_enabled:
+            if not self.forces_off:
+                self.forces_off = True
+                self.log.warning(
+                    "the device turned its forces off: rendering and commanding zero force"
+                )
+            s = 0.0
+        elif self.forces_off:
+            self.forces_off = False
+            self.log.info("the device's forces are on again")
+        if wd.tripped != was_tripped and not quiet:
+            if wd.tripped:
+                self.log.warning(
+                    "slave silent for %g ms: ramping the force to zero over %g ms",
+                    self.timeout_ms,
+                    self.ramp_ms,
+                )
+            else:
+                self.log.info("slave is back: ramping the force up over %g ms", self.resume_ms)
+        return float(s)

@@ -30,6 +30,7 @@ from bridge.net.pairing import PairingError, PairRequest, request_pairing, wait_
 from bridge.net.transport import TransportError
 from bridge.services.common import ServiceBase
 from bridge.services.config import MasterServiceConfig
+from bridge.services.loop import MasterForceGate
 from bridge.services.servo import FINISHED, STATE_NAMES, LoopView, Servo, ServoError
 from bridge.services.spool import RowSpool
 from bridge.wire.messages import SlaveToMaster
@@ -401,7 +402,9 @@ class MasterService(ServiceBase):
         slave_mode = 0
         i = 0
         t_done = None
-        forces_off = False
+        gate = MasterForceGate(
+            wd, cfg.watchdog.timeout_ms, cfg.watchdog.ramp_ms, cfg.watchdog.resume_ms, log
+        )
         self.log_limits(self.limits, None)
         self.state = "running"
         log.info(
@@ -422,30 +425,7 @@ class MasterService(ServiceBase):
                 x_s = along(cfg.control.normal, msg.x_s)
                 if show is not None:
                     show(msg.f_e)
-            was_tripped = wd.tripped
-            scale = wd.step(now, inbox.last_arrival_ns)
-            # a force the operator no longer feels is never commanded at the slave
-            if not device.forces_enabled:
-                if not forces_off:
-                    forces_off = True
-                    log.warning(
-                        "the device turned its forces off: rendering and commanding zero force"
-                    )
-                scale = 0.0
-            elif forces_off:
-                forces_off = False
-                log.info("the device's forces are on again")
-            if wd.tripped != was_tripped:
-                if wd.tripped:
-                    log.warning(
-                        "slave silent for %g ms: ramping the force to zero over %g ms",
-                        cfg.watchdog.timeout_ms,
-                        cfg.watchdog.ramp_ms,
-                    )
-                else:
-                    log.info(
-                        "slave is back: ramping the force up over %g ms", cfg.watchdog.resume_ms
-                    )
+            scale = gate.scale(now, inbox.last_arrival_ns, device.forces_enabled)
             phase, window = (
                 (int(progress.phase), bool(progress.in_task_window))
                 if progress is not None

@@ -847,6 +847,7 @@ class MasterServo(_ServoRole):
     def _loop(self, device: Any) -> str:
         from bridge.control.params import along
         from bridge.control.tasks import NO_PHASE, ForceDisplay, TaskProgress
+        from bridge.services.loop import MasterForceGate
 
         cfg = self.cfg
         st, wd, loop, ch = self.station, self.wd, self.loop, self.ch
@@ -866,7 +867,9 @@ class MasterServo(_ServoRole):
         last_arrival: int | None = None
         beat = time.monotonic_ns() + SHIFT_NS
         parent_gone = False
-        forces_off = False
+        gate = MasterForceGate(
+            wd, cfg.watchdog.timeout_ms, cfg.watchdog.ramp_ms, cfg.watchdog.resume_ms, log
+        )
         net_silent = False
         t_done = None
         t_extras = 0
@@ -914,30 +917,10 @@ class MasterServo(_ServoRole):
                 x_s = along(normal, msg.x_s)
                 if show is not None:
                     show(msg.f_e)
-            was_tripped = wd.tripped
-            scale = wd.step(now, None if parent_gone else last_arrival)
-            if not device.forces_enabled:
-                if not forces_off:
-                    forces_off = True
-                    log.warning(
-                        "the device turned its forces off: rendering and commanding zero force"
-                    )
-                scale = 0.0
-            elif forces_off:
-                forces_off = False
-                log.info("the device's forces are on again")
-            self.forces_enabled = not forces_off
-            if wd.tripped != was_tripped and not parent_gone:
-                if wd.tripped:
-                    log.warning(
-                        "slave silent for %g ms: ramping the force to zero over %g ms",
-                        cfg.watchdog.timeout_ms,
-                        cfg.watchdog.ramp_ms,
-                    )
-                else:
-                    log.info(
-                        "slave is back: ramping the force up over %g ms", cfg.watchdog.resume_ms
-                    )
+            scale = gate.scale(
+                now, None if parent_gone else last_arrival, device.forces_enabled, parent_gone
+            )
+            self.forces_enabled = not gate.forces_off
             phase, window = (
                 (int(progress.phase), bool(progress.in_task_window))
                 if progress is not None

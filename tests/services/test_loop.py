@@ -264,3 +264,47 @@ def _run_on_grid(rate: float, work: list[int], fake: FakeTime) -> None:
         prev = woke
         fake.advance(w)
     assert loop.ticks == len(work)
+
+
+def _gate():
+    from bridge.services.config import WatchdogConfig
+    from bridge.services.loop import MasterForceGate
+
+    cfg = WatchdogConfig()
+    lines: list[str] = []
+
+    class Log:
+        def warning(self, fmt, *a):
+            lines.append("W " + fmt % a)
+
+        def info(self, fmt, *a):
+            lines.append("I " + fmt % a)
+
+    return MasterForceGate(cfg.make(), cfg.timeout_ms, cfg.ramp_ms, cfg.resume_ms, Log()), lines
+
+
+def test_force_gate_zero_while_the_device_has_its_forces_off_logged_once():
+    gate, lines = _gate()
+    ms = 1_000_000
+    assert gate.scale(0, 0, True) == 1.0
+    assert [gate.scale(t * ms, t * ms, False) for t in range(1, 4)] == [0.0, 0.0, 0.0]
+    assert gate.forces_off
+    assert gate.scale(4 * ms, 4 * ms, True) == 1.0 and not gate.forces_off
+    assert lines == [
+        "W the device turned its forces off: rendering and commanding zero force",
+        "I the device's forces are on again",
+    ]
+
+
+def test_force_gate_ramps_to_zero_on_silence_and_logs_unless_quiet():
+    for quiet in (False, True):
+        gate, lines = _gate()
+        ms = 1_000_000
+        gate.scale(0, 0, True)
+        scales = [gate.scale(t * ms, 0, True, quiet) for t in range(0, 200, 5)]
+        assert scales[0] == 1.0 and scales[-1] == 0.0
+        assert all(a >= b for a, b in zip(scales, scales[1:], strict=False))
+        tripped = [ln for ln in lines if ln.startswith("W slave silent")]
+        assert tripped == (
+            [] if quiet else ["W slave silent for 50 ms: ramping the force to zero over 50 ms"]
+        )
