@@ -767,6 +767,43 @@ class _ServoRole:
         gc.disable()
 
 
+class _NetworkView:
+    """What a servo reads of the network process each period, one reader for both roles:
+    the heartbeat (`beat`) and stop, the newest message handed over and the last accepted
+    arrival (the watchdog's), and whether the parent is gone (checked every 64 periods)."""
+
+    def __init__(self, role: _ServoRole, when_gone: str) -> None:
+        self.ch, self.stop, self.ppid = role.ch, role.stop, role.ppid
+        self.when_gone = when_gone
+        """What the servo does when the network process is gone (the log line says it)."""
+        self.beat = time.monotonic_ns() + SHIFT_NS
+        self.parent_gone = False
+        self.last_arrival: int | None = None
+        self._taken = 0
+
+    def poll(self, i: int) -> tuple[str | None, Any, int]:
+        """Period `i`: (why the loop must end or None, the newest message if it is new,
+        else None, its arrival time or 0)."""
+        c = self.ch.control.read()
+        if c is not None:
+            self.beat = c[0]
+            if c[2]:
+                return "stopped by the network process", None, 0
+        if self.stop["signal"]:
+            return f"signal {self.stop['signal']}", None, 0
+        if (i & 63) == 0 and not self.parent_gone and os.getppid() != self.ppid:
+            self.parent_gone = True
+            log.warning("the network process is gone: %s", self.when_gone)
+        v = self.ch.inbound.read()
+        if v is not None:
+            self.last_arrival = v[2] or self.last_arrival
+            if v[0] != self._taken:
+                self._taken = v[0]
+                if v[1]:
+                    return None, self.ch.msg.build(v[3:]), v[1]
+        return None, None, 0
+
+
 class MasterServo(_ServoRole):
     """The master's haptic loop in the servo process: the device, `MasterStation.tick`
     (the control laws of `bridge.control`, unchanged), the `PeriodicLoop` and the arrival
@@ -859,14 +896,11 @@ class MasterServo(_ServoRole):
         dur_ns = int(cfg.master.duration_s * 1e9)
         timeout_ns = wd.timeout_ns
         exit_ns = wd.timeout_ns + wd.ramp_ns + EXIT_GRACE_NS
-        inbound, control, ring, msgslot = ch.inbound, ch.control, ch.ring, ch.msg
+        ring = ch.ring
         push, wake = ring.push, self.wake_fd
         f_e = x_s = 0.0
         slave_mode = 0
-        taken = 0
-        last_arrival: int | None = None
-        beat = time.monotonic_ns() + SHIFT_NS
-        parent_gone = False
+        net = _NetworkView(self, "ramping the force to zero")
         gate = MasterForceGate(
             wd, cfg.watchdog.timeout_ms, cfg.watchdog.ramp_ms, cfg.watchdog.resume_ms, log
         )
@@ -880,35 +914,18 @@ class MasterServo(_ServoRole):
             if t0 is None:
                 t0 = self.t0_ns = now
             device.poll(now)
-            c = control.read()
-            if c is not None:
-                beat = c[0]
-                if c[2]:
-                    return "stopped by the network process"
-            if self.stop["signal"]:
-                return f"signal {self.stop['signal']}"
-            if (i & 63) == 0 and os.getppid() != self.ppid and not parent_gone:
-                parent_gone = True
-                log.warning("the network process is gone: ramping the force to zero")
-            v = inbound.read()
-            msg = None
-            arrival = 0
-            if v is not None:
-                last_arrival = v[2] or last_arrival
-                if v[0] != taken:
-                    taken = v[0]
-                    if v[1]:
-                        arrival = v[1]
-                        msg = msgslot.build(v[3:])
+            why, msg, arrival = net.poll(i)
+            if why is not None:
+                return why
             # a stalled or dead network process hands over no arrival: the watchdog sees
             # the silence by itself; the heartbeat decides when to give up (exit_ns)
-            stale = now - beat > timeout_ns
+            stale = now - net.beat > timeout_ns
             if stale != net_silent:
                 net_silent = stale
                 if stale:
                     log.warning(
                         "the network process is silent (heartbeat %.0f ms old)",
-                        (now - beat) / 1e6,
+                        (now - net.beat) / 1e6,
                     )
                 else:
                     log.info("the network process is back")
@@ -918,7 +935,10 @@ class MasterServo(_ServoRole):
                 if show is not None:
                     show(msg.f_e)
             scale = gate.scale(
-                now, None if parent_gone else last_arrival, device.forces_enabled, parent_gone
+                now,
+                None if net.parent_gone else net.last_arrival,
+                device.forces_enabled,
+                net.parent_gone,
             )
             self.forces_enabled = not gate.forces_off
             phase, window = (
@@ -980,11 +1000,11 @@ class MasterServo(_ServoRole):
                 t_extras = now
                 self._write_extras()
             i += 1
-            if now - beat > exit_ns or (parent_gone and wd.scale == 0.0):
+            if now - net.beat > exit_ns or (net.parent_gone and wd.scale == 0.0):
                 return (
                     "the network process is gone"
-                    if parent_gone
-                    else (f"the network process was silent for {(now - beat) / 1e6:.0f} ms")
+                    if net.parent_gone
+                    else (f"the network process was silent for {(now - net.beat) / 1e6:.0f} ms")
                 )
             if dur_ns and now - t0 >= dur_ns:
                 return "duration reached"
@@ -1089,12 +1109,8 @@ class SlaveServo(_ServoRole):
         n = cfg.control.normal
         dur_ns = int(cfg.slave.duration_s * 1e9)
         exit_ns = wd.timeout_ns + wd.ramp_ns + EXIT_GRACE_NS
-        inbound, control, msgslot = ch.inbound, ch.control, ch.msg
         push, wake = ch.ring.push, self.wake_fd
-        taken = 0
-        last_arrival: int | None = None
-        beat = time.monotonic_ns() + SHIFT_NS
-        parent_gone = False
+        net = _NetworkView(self, "holding position")
         t_extras = 0
         i = 0
         t0 = None
@@ -1107,27 +1123,10 @@ class SlaveServo(_ServoRole):
             if i == 0:  # the workspace box is around where the robot starts
                 p0 = robot.position()
                 ctrl.set_limits(cfg.limits.make(self.f_target, p0, n), p0)
-            c = control.read()
-            if c is not None:
-                beat = c[0]
-                if c[2]:
-                    return "stopped by the network process"
-            if self.stop["signal"]:
-                return f"signal {self.stop['signal']}"
-            if (i & 63) == 0 and os.getppid() != self.ppid and not parent_gone:
-                parent_gone = True
-                log.warning("the network process is gone: holding position")
-            v = inbound.read()
-            msg = None
-            arrival = 0
-            if v is not None:
-                last_arrival = v[2] or last_arrival
-                if v[0] != taken:
-                    taken = v[0]
-                    if v[1]:
-                        arrival = v[1]
-                        msg = msgslot.build(v[3:])
-            wd.step(now, None if parent_gone else last_arrival)
+            why, msg, arrival = net.poll(i)
+            if why is not None:
+                return why
+            wd.step(now, None if net.parent_gone else net.last_arrival)
             was_holding = st.holding
             tk = st.tick(
                 now,
@@ -1174,11 +1173,11 @@ class SlaveServo(_ServoRole):
                 t_extras = now
                 self._write_extras()
             i += 1
-            if now - beat > exit_ns or (parent_gone and wd.tripped):
+            if now - net.beat > exit_ns or (net.parent_gone and wd.tripped):
                 return (
                     "the network process is gone"
-                    if parent_gone
-                    else f"the network process was silent for {(now - beat) / 1e6:.0f} ms"
+                    if net.parent_gone
+                    else f"the network process was silent for {(now - net.beat) / 1e6:.0f} ms"
                 )
             if dur_ns and now - t0 >= dur_ns:
                 return "duration reached"
