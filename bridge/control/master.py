@@ -177,7 +177,8 @@ class MasterController:
         """The m2s message for the state after the last `step`. `scale` is the share of the
         force the device renders (the master's watchdog ramps it down when the slave falls
         silent): the force command carries the same share, so the slave is never asked for
-        a force the operator does not feel."""
+        a force the operator does not feel, and the message carries `scale`, so that the slave
+        can tell this from the operator letting go."""
         self.seq += 1
         f_md = min(max(self.f_md, 0.0), self.f_max)
         return MasterToSlave(
@@ -188,4 +189,7 @@ class MasterController:
             f_md if scale == 1.0 else f_md * scale,
             self.model.active,
             self.boot,
+            0,
+            0,
+            scale,
         )

@@ -9,12 +9,18 @@ Adaptive scheme (Sec. III, Fig. 4 and 5):
                 axes follow the master; every closed segment sends a new k_j.
   HOLD_RELEASE  entered when f_e <= f_sn: hold until the master's position command has come
                 back to the slave (x_sd >= x_s - reach_tol), then FREE.
-  Two additions the paper does not cover: in HOLD_CONTACT, if the operator withdraws above
-  the held position before ever pressing hard enough, the slave returns to FREE; and after
-  leaving a contact, a new one is looked for only once f_e has fallen below f_sn / 2
-  (hysteresis), so a tool still touching the object at release does not start a second,
-  phantom contact from the unloading; or once it has risen by f_sn above its lowest value
-  since the release, so a tool left resting on the object detects the next press.
+  Three additions the paper does not cover. While the master's watchdog scales its force
+  (m2s `scale` < 1: the slave fell silent to it, and the force command ramps to zero and
+  back), a falling f_e is not a release, and for `REGAIN_NS` after the scale is back at 1
+  only a command below f_sn releases: without this, one stall of either side released the
+  contact, the master dropped its model while the operator still pressed, and the slave
+  held until the handle came back above the object (the operator fell through). In
+  HOLD_CONTACT, if the operator withdraws above the held position before ever pressing
+  hard enough, the slave returns to FREE. After leaving a contact, a new one is looked for
+  only once f_e has fallen below f_sn / 2 (hysteresis), so a tool still touching the object
+  at release does not start a second, phantom contact from the unloading; or once it has
+  risen by f_sn above its lowest value since the release, so a tool left resting on the
+  object detects the next press.
 
 Previous MMT and direct reflection: the slave always tracks the delayed master position;
 contact (f_e > f_sn, left at f_e < f_sn / 2) starts an RLS estimate whose value is sent
@@ -35,6 +41,11 @@ from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
 MAX_DT_PERIODS = 5
 """A control step longer than this many nominal periods is taken as one period."""
+REGAIN_NS = 500_000_000
+"""After the master's watchdog scale is back at 1, force control has this long to bring
+f_e back above f_sn (it retracted from the object while the command was scaled towards
+zero) before a low f_e releases the contact again; a lost object is pressed for at most
+this long at the contact speed limit."""
 
 
 class SlaveMode(IntEnum):
@@ -117,6 +128,8 @@ class SlaveController:
         self.master: MasterToSlave | None = None
         self.t_last_ns: int | None = None
         self._resume = False
+        self.regain_until_ns = -1
+        """Until then a low f_e in FORCE releases only with a low command (`REGAIN_NS`)."""
         self.seq = 0
         self.rejected_stale = 0
 
@@ -237,7 +250,9 @@ class SlaveController:
             k = self.seg.step(x_s, f_e)
             if k is not None:
                 self._new_k(k)
-            if f_e <= p.f_sn:
+            if master.scale < 1.0:
+                self.regain_until_ns = t_ns + REGAIN_NS
+            elif f_e <= p.f_sn and (t_ns >= self.regain_until_ns or master.f_md <= p.f_sn):
                 self._leave_contact(_HOLD_RELEASE)
                 self.x_hold = p_s
                 return p_s

@@ -22,8 +22,9 @@ import msgpack
 
 Vec3 = tuple[float, float, float]
 
-SCHEMA_VERSION = 2
-"""2: m2s and s2m carry the clock echo (`t_echo_ns`, `t_echo_rx_ns`)."""
+SCHEMA_VERSION = 3
+"""2: m2s and s2m carry the clock echo (`t_echo_ns`, `t_echo_rx_ns`). 3: m2s carries the
+master watchdog's `scale`."""
 MAX_MESSAGE_BYTES = 512
 
 # Field ranges: physical bounds that no real session of this system exceeds but that exclude
@@ -253,6 +254,10 @@ class MasterToSlave(_Wire):
     send time of the newest message the sender has taken from its peer (the peer's clock)
     and when it arrived (the sender's clock); 0 before there is one
     (`bridge.wire.timesync`).
+    scale: the share of the model's force that the master renders and sends as f_md, below
+    1 while its watchdog ramps the force down for a silent slave and back up when the slave
+    returns. A force command falling with scale < 1 is the network, not the operator
+    letting go: the slave does not take it for a release (`bridge.control.slave`).
     """
 
     seq: int
@@ -264,6 +269,7 @@ class MasterToSlave(_Wire):
     boot: int = 0
     t_echo_ns: int = 0
     t_echo_rx_ns: int = 0
+    scale: float = 1.0
 
     TAG: ClassVar[int] = 1
     SPEC: ClassVar = (
@@ -276,6 +282,7 @@ class MasterToSlave(_Wire):
         ("boot", "int", 0, INT_MAX),
         ("t_echo_ns", "int", 0, INT_MAX),
         ("t_echo_rx_ns", "int", 0, INT_MAX),
+        ("scale", "float", 0.0, 1.0),
     )
 
 

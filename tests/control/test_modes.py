@@ -5,13 +5,16 @@ passed to the other side's next `step`."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import pytest
 
+from bridge.control.limits import SafetyLimits
 from bridge.control.master import MasterController, MasterMode
 from bridge.control.params import ControlParams, Scheme
-from bridge.control.slave import SlaveController, SlaveMode
+from bridge.control.slave import REGAIN_NS, SlaveController, SlaveMode
+from bridge.control.watchdog import ArrivalWatchdog
 from bridge.wire.messages import MasterToSlave, SlaveToMaster
 
 DT = 1e-3
@@ -63,10 +66,22 @@ class Row:
 
 
 def run(
-    params: ControlParams, path: list[float], k_env: float = 300.0, lag_s: float = 0.0
+    params: ControlParams,
+    path: list[float],
+    k_env: float = 300.0,
+    lag_s: float = 0.0,
+    scale_at: Callable[[int], float] = lambda i: 1.0,
+    k_env_at: Callable[[int], float] | None = None,
+    limits: SafetyLimits | None = None,
 ) -> tuple[list[Row], MasterController, SlaveController]:
+    """The pair in lockstep over `path` (master positions, one per period). `scale_at(i)`:
+    the master watchdog's scale in period i; `k_env_at(i)`: the object's stiffness then
+    (default `k_env` throughout); `limits`: the slave's receive-side limits (none: the paper's
+    law unguarded)."""
     master = MasterController(params, DT)
     slave = SlaveController(params, DT)
+    if limits is not None:
+        slave.set_limits(limits, (0.0, 0.0, path[0]))
     x_s = path[0]
     s2m: SlaveToMaster | None = None
     rows: list[Row] = []
@@ -74,8 +89,8 @@ def run(
         t = i * DT_NS
         s2m_in = s2m
         master.step((0.0, 0.0, x_m), (0.0, 0.0, 0.0), s2m_in)
-        m2s = master.message(t)
-        f_e = max(0.0, -k_env * x_s)
+        m2s = master.message(t, scale_at(i))
+        f_e = max(0.0, -(k_env if k_env_at is None else k_env_at(i)) * x_s)
         cmd = slave.step(t, (0.0, 0.0, x_s), f_e, m2s)[2]
         s2m = slave.message(t)
         rows.append(
@@ -302,6 +317,114 @@ def test_adaptive_withdraw_has_no_spurious_second_contact():
     ]
     assert distinct(r.master_mode for r in rows) == MASTER_SEQUENCE
     assert slave.episode == 1
+
+
+def press_and_hold(hold_s: float, depth: float = -0.010) -> list[float]:
+    """Down at 10 mm/s from TOP to `depth`, then held there `hold_s`."""
+    path = []
+    x = TOP
+    while x > depth:
+        path.append(x)
+        x -= 0.01 * DT
+    return path + [depth] * int(hold_s / DT)
+
+
+def watchdog_scales(n: int, i_silent: int, silent_s: float) -> list[float]:
+    """The master watchdog's scale (the services' defaults: 50 ms timeout, 50 ms down, 200 ms
+    back up) when the slave's messages stop arriving for `silent_s` from period i_silent."""
+    wd = ArrivalWatchdog(50_000_000, 50_000_000, 200_000_000)
+    i_back = i_silent + int(silent_s / DT)
+    last = None
+    out = []
+    for i in range(n):
+        if not i_silent <= i < i_back:
+            last = i * DT_NS
+        out.append(wd.step(i * DT_NS, last))
+    return out
+
+
+def first(rows: list[Row], pred: Callable[[Row], bool], start: int = 0) -> int:
+    return next(r.i for r in rows[start:] if pred(r))
+
+
+# Regression (a demo run on a loaded machine, and the one-way cut in test_outages.py): while
+# the master's watchdog scaled its force towards zero, the slave's force control followed
+# the command down, f_e fell below f_sn and the slave took it for a release. The master then
+# dropped its model with the operator still pressing, the slave held, and the operator fell
+# through to -190 mm with nothing rendered.
+@pytest.mark.parametrize("silent_s", [1.0, 2.0])
+def test_adaptive_watchdog_ramp_is_not_a_release(silent_s):
+    p = ControlParams()
+    path = press_and_hold(4.0)
+    i_silent = len(path) - int(3.0 / DT)
+    scales = watchdog_scales(len(path), i_silent, silent_s)
+    rows, master, slave = run(p, path, lag_s=0.03, scale_at=scales.__getitem__)
+    i_off = first(rows, lambda r: r.m2s.scale < 1.0)
+    i_on = first(rows, lambda r: r.m2s.scale == 1.0, i_off)
+    # the case: the command fell with the scale and the force with it, below f_sn
+    assert min(r.m2s.f_md for r in rows[i_off:i_on]) < p.f_sn
+    assert min(r.f_e for r in rows[i_off : i_on + 100]) <= p.f_sn
+    # and the contact held: no release, the model kept rendering, the force came back
+    assert distinct(r.slave_mode for r in rows) == SLAVE_SEQUENCE[:3]
+    i_render = first(rows, lambda r: r.master_mode is MasterMode.RENDERING)
+    assert all(r.master_mode is MasterMode.RENDERING for r in rows[i_render:])
+    assert all(r.s2m.contact for r in rows[first(rows, lambda r: r.s2m.contact) :])
+    i_regained = first(rows, lambda r: r.f_e > p.f_sn, i_on)
+    assert i_regained - i_on < REGAIN_NS // DT_NS
+    assert rows[-1].f_e == pytest.approx(rows[-1].m2s.f_md, rel=0.05)
+    assert slave.episode == 1
+
+
+def test_adaptive_release_during_the_watchdog_ramp_ends_the_contact_when_it_is_back():
+    """The operator lets go while the slave is silent to the master: the command is low with
+    the scale back at 1, which is a release (then FREE once the master is above)."""
+    p = ControlParams()
+    path = press_and_hold(1.0)
+    i_silent = len(path) - int(0.5 / DT)
+    path += [TOP] * int(1.0 / DT)
+    scales = watchdog_scales(len(path), i_silent, 1.0)
+    rows, master, slave = run(p, path, lag_s=0.03, scale_at=scales.__getitem__)
+    assert distinct(r.slave_mode for r in rows) == SLAVE_SEQUENCE
+    i_off = first(rows, lambda r: r.m2s.scale < 1.0)
+    i_on = first(rows, lambda r: r.m2s.scale == 1.0, i_off)
+    i_release = first(rows, lambda r: r.slave_mode is SlaveMode.HOLD_RELEASE)
+    assert i_release == i_on  # not REGAIN_NS later: the command says the operator let go
+    assert rows[-1].master_mode is MasterMode.IDLE
+
+
+@pytest.mark.parametrize("guarded", [False, True])
+def test_adaptive_object_gone_after_the_watchdog_ramp_releases_after_regain(guarded):
+    """The object is gone when the slave is heard again and the operator still presses: the
+    force cannot come back, and the contact ends REGAIN_NS after the scale is back at 1,
+    having pressed into nothing at most at the contact speed limit until then."""
+    p = ControlParams()
+    path = press_and_hold(3.0)
+    i_silent = len(path) - int(2.0 / DT)
+    scales = watchdog_scales(len(path), i_silent, 0.3)
+    i_gone = i_silent + 100
+    rows, master, slave = run(
+        p,
+        path,
+        lag_s=0.03,
+        scale_at=scales.__getitem__,
+        k_env_at=lambda i: 300.0 if i < i_gone else 0.0,
+        limits=SafetyLimits.from_task(4.0, centre=(0.0, 0.0, 0.0)) if guarded else None,
+    )
+    i_off = first(rows, lambda r: r.m2s.scale < 1.0, i_silent)
+    i_on = first(rows, lambda r: r.m2s.scale == 1.0, i_off)
+    i_release = first(rows, lambda r: r.slave_mode is SlaveMode.HOLD_RELEASE)
+    assert all(r.f_e == 0.0 for r in rows[i_on:i_release])
+    assert all(r.m2s.f_md > p.f_sn for r in rows[i_on:i_release])  # the operator presses
+    # REGAIN_NS from the last period with the scale below 1
+    assert i_release - (i_on - 1) == REGAIN_NS // DT_NS
+    v_press = slave.fc.v_press
+    travel = rows[i_gone].x_s - min(r.cmd for r in rows[i_gone:])
+    assert travel <= v_press * (i_release - i_gone) * DT + 1e-9
+    # then it goes no deeper: it holds where it is (guarded: the master at -10 mm is above
+    # the robot only unguarded, which then follows the master back up in FREE)
+    deepest = rows[i_release - 1].cmd
+    assert all(r.cmd >= deepest for r in rows[i_release:])
+    assert rows[-1].slave_mode is (SlaveMode.HOLD_RELEASE if guarded else SlaveMode.FREE)
 
 
 # ----------------------------------------------------------------------------- previous MMT

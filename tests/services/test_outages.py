@@ -126,6 +126,9 @@ def test_a_two_second_one_way_cut(pair_factory, direction):
     m = finish(pair)
     check(pair, f"{direction} cut 2 s")
     assert m["stable"]
+    # and the press went on: before the m2s scale, the s2m cut released the contact while
+    # the operator pressed on, nothing was rendered and the handle fell through to -190 mm
+    assert m["task_completed"], m
 
 
 @pytest.mark.parametrize(
@@ -141,6 +144,10 @@ def test_a_stalled_process(pair_factory, role, stall_s):
     m = finish(pair)
     check(pair, f"SIGSTOP {role} {stall_s} s")
     assert m["max_force_jump_N"] < 1e-9
+    if stall_s < 0.6:
+        # the press goes on (after 3 s the servos have stopped: the network process was
+        # silent for longer than they wait, 600 ms)
+        assert m["task_completed"], m
 
 
 def test_bursty_loss(pair_factory):
