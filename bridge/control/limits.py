@@ -6,6 +6,7 @@ need, on the side that acts on it:
 
   slave   `ForceCommandLimit`  the force command f_sd (= the master's f_md): level and rate
           `WorkspaceLimit`     the position command x_sd: a workspace box and a speed limit
+          `ContactForceCeiling` the measured force: above the limit, no command goes deeper
   master  `StiffnessLimit`     a received stiffness k: into [k_min, k_max], nonsense ignored
           `ModelRateLimit`     how fast the rendered model force may change (N/s)
 
@@ -36,6 +37,7 @@ from bridge.wire.messages import FORCE_MAX, POS_MAX, VEL_MAX, Vec3
 from bridge.wire.units import F_TARGET
 
 __all__ = [
+    "ContactForceCeiling",
     "ForceCommandLimit",
     "ModelRateLimit",
     "SafetyLimits",
@@ -284,6 +286,68 @@ class WorkspaceLimit:
         }
 
 
+class ContactForceCeiling:
+    """Slave side: bounds the force the robot presses with in every mode, position control
+    included, by what it measures.
+
+    `ForceCommandLimit` bounds force control's command, but in position control (the
+    adaptive scheme's FREE mode, the previous MMT and direct reflection throughout) the
+    robot follows the master's position into the object, and the force is the object's
+    stiffness times the depth: the previous MMT with its force model update at 100 ms
+    pressed a stiff object with tens of newtons while the operator felt the 4 N task.
+
+    Args:
+        f_max: the largest measured normal force (N), > 0, at which the robot may still be
+            commanded deeper into the object.
+        normal: the contact normal (unit, pointing out of the object): deeper is against it.
+
+    `step(cmd, p_s, f_e)` returns the position command to act on: while f_e > f_max (or f_e
+    is not finite), a command deeper along the normal than the robot's measured position
+    p_s is moved back onto it along the normal (the tangential part is kept), and `clamps`
+    counts; a command at or above the robot's depth, or any command while f_e <= f_max, is
+    returned unchanged (the same tuple). The robot then holds its depth, and any command out
+    of the object (a release, force control backing off) goes through.
+
+    Guarantee: while f_e > f_max, the output is never deeper along the normal than p_s:
+    exactly for a normal along a world axis (the tasks'), within rounding otherwise.
+    """
+
+    __slots__ = ("f_max", "normal", "clamps", "_axis")
+
+    def __init__(self, f_max: float, normal: Vec3) -> None:
+        self.f_max = _positive("f_max", f_max)
+        n = _vec("normal", normal)
+        norm = math.hypot(n[0], n[1], n[2])
+        if abs(norm - 1.0) > 1e-9:
+            raise ValueError(f"normal must be a unit vector, got {normal!r}")
+        self.normal = n
+        self.clamps = 0
+        axes = [i for i in range(3) if n[i] != 0.0]
+        self._axis = axes[0] if len(axes) == 1 else None
+        """The normal's world axis, if it is one: the depth is then held exactly."""
+
+    def step(self, cmd: Vec3, p_s: Vec3, f_e: float) -> Vec3:
+        if -math.inf < f_e <= self.f_max:
+            return cmd
+        n = self.normal
+        depth = (cmd[0] - p_s[0]) * n[0] + (cmd[1] - p_s[1]) * n[1] + (cmd[2] - p_s[2]) * n[2]
+        if depth >= 0.0:
+            return cmd
+        self.clamps += 1
+        if not math.isfinite(depth):
+            return p_s
+        a = self._axis
+        if a is not None:
+            out = list(cmd)
+            out[a] = p_s[a]
+            return (out[0], out[1], out[2])
+        return (cmd[0] - depth * n[0], cmd[1] - depth * n[1], cmd[2] - depth * n[2])
+
+    def counts(self) -> dict[str, int]:
+        """The counter: clamps."""
+        return {"clamps": self.clamps}
+
+
 class StiffnessLimit:
     """Master side: what a received stiffness estimate may be before the model applies it.
 
@@ -404,7 +468,7 @@ BELOW_SURFACE = 0.1
 object when the centre is on its surface. The softest simulated object (the linear 300 N/m
 spring) is 23 mm deep at the 7 N force limit; 0.1 m leaves room for a surface whose height is
 known only roughly and for thicker soft objects. Pressing force is bounded by
-`ForceCommandLimit`, not by this wall; the wall stops gross errors (a table or the robot's
+`ForceCommandLimit` and `ContactForceCeiling`, not by this wall; the wall stops gross errors (a table or the robot's
 own base below)."""
 
 ABOVE_SURFACE = 0.3
@@ -543,6 +607,10 @@ class SafetyLimits:
     def force_command_limit(self) -> ForceCommandLimit:
         """A new slave force command limit with these numbers."""
         return ForceCommandLimit(self.f_limit, self.force_rate_N_per_s)
+
+    def contact_force_ceiling(self, normal: Vec3) -> ContactForceCeiling:
+        """A new slave contact force ceiling at f_limit along `normal`."""
+        return ContactForceCeiling(self.f_limit, normal)
 
     def workspace_limit(self) -> WorkspaceLimit:
         """A new slave workspace limit with these numbers (call its `reset` before use)."""

@@ -35,7 +35,12 @@ from enum import IntEnum
 
 from bridge.control.estimators import ForgettingRLS, segment_estimator
 from bridge.control.force_control import AdaptiveForceController
-from bridge.control.limits import ForceCommandLimit, SafetyLimits, WorkspaceLimit
+from bridge.control.limits import (
+    ContactForceCeiling,
+    ForceCommandLimit,
+    SafetyLimits,
+    WorkspaceLimit,
+)
 from bridge.control.params import ControlParams, Scheme, along_fn, with_normal
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
@@ -91,6 +96,8 @@ class SlaveController:
         simulator runs it by default)."""
         self.workspace: WorkspaceLimit | None = None
         """With `set_limits`: the position command is kept in a box and under a speed."""
+        self.ceiling: ContactForceCeiling | None = None
+        """With `set_limits`: above the force limit, measured, no command goes deeper."""
         self.p = params
         self.boot = boot
         self.n = params.normal
@@ -147,6 +154,7 @@ class SlaveController:
         self.f_limit = limits.force_command_limit()
         self.workspace = limits.workspace_limit()
         self.workspace.reset(p_s)
+        self.ceiling = limits.contact_force_ceiling(self.n)
         # in contact, force control presses at most this fast (it releases at full speed)
         self.fc.v_press = min(self.fc.v_max, limits.v_contact)
 
@@ -156,6 +164,8 @@ class SlaveController:
             out["force"] = self.f_limit.counts()
         if self.workspace is not None:
             out["workspace"] = self.workspace.counts()
+        if self.ceiling is not None:
+            out["contact_force"] = self.ceiling.counts()
         return out
 
     def _start_force(self, x_s: float, f_e: float, f_md: float) -> None:
@@ -196,6 +206,8 @@ class SlaveController:
             cmd = self._adaptive(t_ns, dt, p_s, x_s, f_e, master)
         else:
             cmd = self._track(t_ns, x_s, f_e, master)
+        if self.ceiling is not None:
+            cmd = self.ceiling.step(cmd, p_s, f_e)
         if self.workspace is not None:
             cmd = self.workspace.step(cmd, dt)
         self.p_cmd = cmd

@@ -1,5 +1,5 @@
 """The receive-side limits (`bridge.control.limits`): ForceCommandLimit, WorkspaceLimit,
-StiffnessLimit, ModelRateLimit and SafetyLimits.
+ContactForceCeiling, StiffnessLimit, ModelRateLimit and SafetyLimits.
 
 Unit tests of each rule and counter (in range passes unchanged, each clamp triggers and is
 counted, reset semantics, non-finite input), then hypothesis properties over arbitrary
@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from bridge.control.limits import (
     FORCE_MARGIN_N,
+    ContactForceCeiling,
     ForceCommandLimit,
     ModelRateLimit,
     SafetyLimits,
@@ -331,6 +332,84 @@ def test_workspace_bad_dt_raises(dt):
         lim.step((0.0, 0.0, 0.0), dt)
 
 
+# ------------------------------------------------------------------------ ContactForceCeiling
+
+UP = (0.0, 0.0, 1.0)
+
+
+def test_ceiling_below_the_limit_passes_unchanged():
+    c = ContactForceCeiling(7.0, UP)
+    cmd = (0.01, 0.02, -0.05)
+    assert c.step(cmd, (0.0, 0.0, 0.0), 7.0) is cmd  # at the limit: still unchanged
+    assert c.clamps == 0
+
+
+def test_ceiling_above_the_limit_holds_the_depth_keeps_the_tangent():
+    c = ContactForceCeiling(7.0, UP)
+    p_s = (0.001, 0.0, -0.004)
+    assert c.step((0.01, 0.02, -0.05), p_s, 7.5) == (0.01, 0.02, -0.004)
+    assert c.clamps == 1
+    out = (0.0, 0.0, 0.003)  # out of the object: a release goes through
+    assert c.step(out, p_s, 30.0) is out
+    assert c.clamps == 1
+
+
+def test_ceiling_along_a_tilted_normal():
+    n = (0.0, math.sqrt(0.5), math.sqrt(0.5))
+    c = ContactForceCeiling(7.0, n)
+    p_s = (0.0, 0.0, 0.0)
+    got = c.step((0.01, -0.02, 0.0), p_s, 9.0)  # 0.014 m deep along n
+    assert abs(sum(g * k for g, k in zip(got, n, strict=True))) < 1e-15
+    assert got[0] == 0.01  # the part across the normal is kept
+    assert got[1] - got[2] == pytest.approx(-0.02)
+
+
+@pytest.mark.parametrize("bad", NONFINITE)
+def test_ceiling_non_finite_force_holds_the_depth(bad):
+    c = ContactForceCeiling(7.0, UP)
+    assert c.step((0.0, 0.0, -0.05), (0.0, 0.0, -0.004), bad)[2] == -0.004
+
+
+def test_ceiling_non_finite_command_holds_the_robot():
+    c = ContactForceCeiling(7.0, UP)
+    p_s = (0.0, 0.0, -0.004)
+    assert c.step((NAN, 0.0, -0.05), p_s, 8.0) is p_s
+
+
+@pytest.mark.parametrize(
+    "f_max, normal", [(0.0, UP), (NAN, UP), (7.0, (0.0, 0.0, 2.0)), (7.0, (0.0, 0.0, NAN))]
+)
+def test_ceiling_validates(f_max, normal):
+    with pytest.raises(ValueError):
+        ContactForceCeiling(f_max, normal)
+
+
+unit = st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(
+    lambda v: math.hypot(*v) > 0.1
+)
+finite_pt = st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1))
+
+
+@HYP
+@given(v=unit, cmd=finite_pt, p_s=finite_pt, f_e=st.floats(allow_nan=True))
+def test_ceiling_property_never_deeper_above_the_limit(v, cmd, p_s, f_e):
+    r = math.hypot(*v)
+    n = (v[0] / r, v[1] / r, v[2] / r)
+    c = ContactForceCeiling(7.0, n)
+    out = c.step(cmd, p_s, f_e)
+    if f_e <= 7.0:
+        assert out is cmd
+        return
+    depth = sum((o - p) * k for o, p, k in zip(out, p_s, n, strict=True))
+    if n.count(0.0) == 2:  # along a world axis: exactly
+        assert depth >= 0.0
+    assert depth >= -1e-12
+    # it moved along the normal only: the part across it is the command's
+    delta = [o - x for o, x in zip(out, cmd, strict=True)]
+    along = sum(d * k for d, k in zip(delta, n, strict=True))
+    assert max(abs(d - along * k) for d, k in zip(delta, n, strict=True)) < 1e-12
+
+
 # --------------------------------------------------------------------------- StiffnessLimit
 
 
@@ -486,6 +565,8 @@ def test_safety_builds_the_limits():
     w = s.workspace_limit()
     assert (w.lo, w.hi, w.v_max, w.x_cmd) == (s.box_lo, s.box_hi, s.v_max, None)
     assert s.model_rate_limit().rate_N_per_s == s.model_rate_N_per_s
+    c = s.contact_force_ceiling(UP)
+    assert (c.f_max, c.normal) == (s.f_limit, UP)
 
 
 @pytest.mark.parametrize(

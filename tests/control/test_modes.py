@@ -427,6 +427,27 @@ def test_adaptive_object_gone_after_the_watchdog_ramp_releases_after_regain(guar
     assert rows[-1].slave_mode is (SlaveMode.HOLD_RELEASE if guarded else SlaveMode.FREE)
 
 
+@pytest.mark.parametrize("scheme", [Scheme.MMT, Scheme.DIRECT])
+@pytest.mark.parametrize("guarded", [False, True])
+def test_position_control_into_a_stiff_object_stops_at_the_force_limit(scheme, guarded):
+    """The slave tracks the master's position (the previous MMT, direct reflection): 10 mm
+    into a 3000 N/m object is 30 N. Guarded, the contact force ceiling stops the robot at
+    the force limit (7 N for the 4 N task), within what it moves in one period past it."""
+    p = ControlParams(scheme=scheme)
+    limits = SafetyLimits.from_task(4.0, centre=(0.0, 0.0, 0.0))
+    rows, master, slave = run(
+        p, press_and_hold(1.0), k_env=3000.0, lag_s=0.03, limits=limits if guarded else None
+    )
+    peak = max(r.f_e for r in rows)
+    if not guarded:
+        assert peak > 25.0  # the case the ceiling is for
+        return
+    step = max(abs(b.x_s - a.x_s) for a, b in zip(rows, rows[1:], strict=False))
+    assert limits.f_limit < peak <= limits.f_limit + 3000.0 * step
+    assert slave.limit_counts()["contact_force"]["clamps"] > 0
+    assert rows[-1].f_e == pytest.approx(limits.f_limit, abs=3000.0 * step)
+
+
 # ----------------------------------------------------------------------------- previous MMT
 
 
