@@ -468,8 +468,8 @@ BELOW_SURFACE = 0.1
 object when the centre is on its surface. The softest simulated object (the linear 300 N/m
 spring) is 23 mm deep at the 7 N force limit; 0.1 m leaves room for a surface whose height is
 known only roughly and for thicker soft objects. Pressing force is bounded by
-`ForceCommandLimit` and `ContactForceCeiling`, not by this wall; the wall stops gross errors (a table or the robot's
-own base below)."""
+`ForceCommandLimit` and `ContactForceCeiling`, not by this wall; the wall stops gross errors
+(a table or the robot's own base below)."""
 
 ABOVE_SURFACE = 0.3
 """How far above the centre along the normal the box reaches (m): the tasks start 10 to 20 mm
