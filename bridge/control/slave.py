@@ -292,6 +292,7 @@ class SlaveController:
         self.contact = False
         self.armed = False
         self.f_rest = math.inf
+        self.regain_until_ns = -1  # a ramp of this contact says nothing about the next
 
     def _track(self, t_ns: int, x_s: float, f_e: float, master: MasterToSlave) -> Vec3:
         p = self.p
