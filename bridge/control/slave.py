@@ -9,18 +9,21 @@ Adaptive scheme (Sec. III, Fig. 4 and 5):
                 axes follow the master; every closed segment sends a new k_j.
   HOLD_RELEASE  entered when f_e <= f_sn: hold until the master's position command has come
                 back to the slave (x_sd >= x_s - reach_tol), then FREE.
-  Three additions the paper does not cover. While the master's watchdog scales its force
-  (m2s `scale` < 1: the slave fell silent to it, and the force command ramps to zero and
-  back), a falling f_e is not a release, and for `REGAIN_NS` after the scale is back at 1
-  only a command below f_sn releases: without this, one stall of either side released the
-  contact, the master dropped its model while the operator still pressed, and the slave
-  held until the handle came back above the object (the operator fell through). In
-  HOLD_CONTACT, if the operator withdraws above the held position before ever pressing
-  hard enough, the slave returns to FREE. After leaving a contact, a new one is looked for
-  only once f_e has fallen below f_sn / 2 (hysteresis), so a tool still touching the object
-  at release does not start a second, phantom contact from the unloading; or once it has
-  risen by f_sn above its lowest value since the release, so a tool left resting on the
-  object detects the next press.
+  Four additions the paper does not cover:
+  - While the master's watchdog scales its force (m2s `scale` < 1: the slave fell silent to
+    it, and the force command ramps to zero and back), a falling f_e is not a release, and
+    for `REGAIN_NS` after the scale is back at 1 only a command below f_sn releases.
+  - In HOLD_RELEASE, a master that goes on deeper by `REPRESS_M` than at the release is
+    pressing on: FREE, and the contact is found again.
+    Without these two, one stall of either side, or a light first touch, released the
+    contact; the master dropped its model while the operator still pressed, and the slave
+    held until the handle came back above the object (the operator fell through).
+  - In HOLD_CONTACT, if the operator withdraws above the held position before ever pressing
+    hard enough, the slave returns to FREE.
+  - After leaving a contact, a new one is looked for only once f_e has fallen below f_sn / 2
+    (hysteresis), so a tool still touching the object at release does not start a second,
+    phantom contact from the unloading; or once it has risen by f_sn above its lowest value
+    since the release, so a tool left resting on the object detects the next press.
 
 Previous MMT and direct reflection: the slave always tracks the delayed master position;
 contact (f_e > f_sn, left at f_e < f_sn / 2) starts an RLS estimate whose value is sent
@@ -46,6 +49,13 @@ from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
 MAX_DT_PERIODS = 5
 """A control step longer than this many nominal periods is taken as one period."""
+REPRESS_M = 0.002
+"""In HOLD_RELEASE, a master position this much deeper than at the release is the operator
+pressing on (the force fell below f_sn without the operator letting go: a light first
+touch, a dip, an object that gave way): the slave goes back to FREE and finds the contact
+again, instead of holding while the master renders nothing and the handle sinks. Well
+above hand tremor (tenths of a millimetre); at the tasks' 10-20 mm/s, 0.1-0.2 s of
+pressing on."""
 REGAIN_NS = 500_000_000
 """After the master's watchdog scale is back at 1, force control has this long to bring
 f_e back above f_sn (it retracted from the object while the command was scaled towards
@@ -129,6 +139,8 @@ class SlaveController:
         self.f_rest = math.inf
         self.x_contact = 0.0
         self.x_hold: Vec3 | None = None
+        self.x_sd_release = -math.inf
+        """The master's position (along the normal) when the last contact was released."""
         self.p_cmd: Vec3 | None = None
         self.p_s: Vec3 = (0.0, 0.0, 0.0)
         self.f_e = 0.0
@@ -267,6 +279,7 @@ class SlaveController:
             elif f_e <= p.f_sn and (t_ns >= self.regain_until_ns or master.f_md <= p.f_sn):
                 self._leave_contact(_HOLD_RELEASE)
                 self.x_hold = p_s
+                self.x_sd_release = x_sd
                 return p_s
             f_sd = master.f_md if self.f_limit is None else self.f_limit.step(master.f_md, dt)
             servo = self.force_servo
@@ -276,7 +289,7 @@ class SlaveController:
                 x_n = servo(f_sd, master.x_m)
             return with_normal(self.n, master.x_m, x_n)
         # HOLD_RELEASE
-        if x_sd >= x_s - p.reach_tol:
+        if x_sd >= x_s - p.reach_tol or x_sd < self.x_sd_release - REPRESS_M:
             self.mode = _FREE
             return master.x_m
         assert self.x_hold is not None  # set on entering HOLD_RELEASE

@@ -13,7 +13,7 @@ import pytest
 from bridge.control.limits import SafetyLimits
 from bridge.control.master import MasterController, MasterMode
 from bridge.control.params import ControlParams, Scheme
-from bridge.control.slave import REGAIN_NS, SlaveController, SlaveMode
+from bridge.control.slave import REGAIN_NS, REPRESS_M, SlaveController, SlaveMode
 from bridge.control.watchdog import ArrivalWatchdog
 from bridge.wire.messages import MasterToSlave, SlaveToMaster
 
@@ -425,6 +425,47 @@ def test_adaptive_object_gone_after_the_watchdog_ramp_releases_after_regain(guar
     deepest = rows[i_release - 1].cmd
     assert all(r.cmd >= deepest for r in rows[i_release:])
     assert rows[-1].slave_mode is (SlaveMode.HOLD_RELEASE if guarded else SlaveMode.FREE)
+
+
+# Regression (the demo with the FRI stand-ins, CI under load): a light first touch went to
+# FORCE at f_e just above f_sn, a dip released it, the master dropped its model, and the
+# slave held in HOLD_RELEASE while the handle sank 170 mm with nothing rendered.
+def test_adaptive_pressing_on_after_a_release_finds_the_contact_again():
+    p = ControlParams()
+    path = press_and_hold(0.5, -0.030)  # on down to -30 mm: the operator feels nothing
+    i_dip = next(i for i, x in enumerate(path) if x < -0.006)
+    # the object gives way for 40 ms mid-press: f_e 0, a release by the paper's rule
+    rows, master, slave = run(
+        p,
+        path,
+        lag_s=0.03,
+        k_env_at=lambda i: 0.0 if i_dip <= i < i_dip + 40 else 300.0,
+    )
+    modes = distinct(r.slave_mode for r in rows)
+    assert modes[:5] == SLAVE_SEQUENCE  # released, then FREE again ...
+    i_rel = first(rows, lambda r: r.slave_mode is SlaveMode.HOLD_RELEASE)
+    i_free = first(rows, lambda r: r.slave_mode is SlaveMode.FREE, i_rel)
+    # ... because the master went REPRESS_M deeper, not back up
+    assert rows[i_free].m2s.x_m[2] < rows[i_rel].m2s.x_m[2] - REPRESS_M + 1e-4
+    assert rows[i_free].m2s.x_m[2] < rows[i_free].x_s - p.reach_tol
+    assert modes[5:] == [SlaveMode.HOLD_CONTACT, SlaveMode.FORCE]
+    assert slave.episode == 2
+    last = rows[-1]
+    assert last.master_mode is MasterMode.RENDERING
+    assert last.f_e > 10 * p.f_sn
+    assert abs(last.f_m - last.f_e) < 0.2 * last.f_e
+
+
+def test_adaptive_hold_release_waits_while_the_master_stays():
+    """The paper's rule stands when the master neither comes back nor presses on: the slave
+    holds (here the object gives way at the end of the press and the operator stays)."""
+    p = ControlParams()
+    path = press_and_hold(1.0)
+    i_dip = len(path) - 500
+    rows, master, slave = run(p, path, lag_s=0.03, k_env_at=lambda i: 0.0 if i >= i_dip else 300.0)
+    assert distinct(r.slave_mode for r in rows) == SLAVE_SEQUENCE[:4]
+    i_rel = first(rows, lambda r: r.slave_mode is SlaveMode.HOLD_RELEASE)
+    assert {r.cmd for r in rows[i_rel:]} == {rows[i_rel].x_s}
 
 
 @pytest.mark.parametrize("scheme", [Scheme.MMT, Scheme.DIRECT])

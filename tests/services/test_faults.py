@@ -256,33 +256,6 @@ def test_a_second_slave_is_refused_and_a_replayed_slave_log_is_ignored(pair_fact
     pair.start_slave()
     pair.start_master()
     pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
-    # a second slave for the same pair, connected to the first one
-    second = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bridge.cli",
-            "slave",
-            "--pair",
-            pair.pair,
-            "--connect",
-            pair.endpoint,
-            "--no-log",
-            "--duration",
-            "5",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=tmp_path,
-    )
-    # refused at start where it sees the first slave's token; in this peer topology it may
-    # not, and then it runs unpaired: it acts on nothing and the master keeps its slave
-    assert "Traceback" not in second.stderr and "paired with master" not in second.stderr
-    assert (second.returncode == 1 and "another slave is already running" in second.stderr) or (
-        second.returncode == 0 and "unpaired" in second.stderr
-    ), second.stderr
-    assert pair.status("master")["pairing"]["peer"] == f"{pair.status('slave')['boot']:x}"
     # the old run's slave log, republished into this pair: `ammt replay` refuses (the
     # master is alive and would reject them), so the test puts the recorded bytes on the
     # bus itself, as an attacker with the log would
@@ -319,10 +292,38 @@ def test_a_second_slave_is_refused_and_a_replayed_slave_log_is_ignored(pair_fact
         pub.put(data)
         time.sleep(0.001)
     pub.undeclare()
-    time.sleep(0.3)
-    st = pair.status("master")
-    assert st["s2m"]["rejected"].get("foreign", 0) > 100, st["s2m"]
+    # a second slave for the same pair, connected to the first one
+    second = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bridge.cli",
+            "slave",
+            "--pair",
+            pair.pair,
+            "--connect",
+            pair.endpoint,
+            "--no-log",
+            "--duration",
+            "5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    # refused at start where it sees the first slave's token; in this peer topology it may
+    # not, and then it runs unpaired: it acts on nothing and the master keeps its slave
+    assert "Traceback" not in second.stderr and "paired with master" not in second.stderr
+    assert (second.returncode == 1 and "another slave is already running" in second.stderr) or (
+        second.returncode == 0 and "unpaired" in second.stderr
+    ), second.stderr
     m = run_to_end(pair)
+    # from the summaries, not a status query: on a loaded machine the press can end before
+    # the query (it did: the master was gone and the query had no answer)
+    ms = pair.summary("master")
+    assert ms["s2m"]["rejected"].get("foreign", 0) > 100, ms["s2m"]
+    assert ms["pairing"]["peer"] == f"{pair.summary('slave')['boot']:x}"  # kept its slave
     assert m["stable"] and m["task_completed"] and m["max_force_jump_N"] < 1e-9
     assert slave_f_e(pair).max() < F_BOUND
 
