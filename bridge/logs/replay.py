@@ -179,7 +179,7 @@ class AsSlave:
     def restamp(self, m: LogMessage) -> bytes:
         """A recorded s2m message as this stand-in sends it now."""
         cls = WIRE_TOPICS[m.topic]
-        msg: Any = cls.from_wire(m.data)
+        msg: Any = cls.from_log(m.data)
         with self._lock:
             self._seq[m.topic] += 1
             seq = self._seq[m.topic]

@@ -56,7 +56,7 @@ def _series(path: str | Path) -> tuple[dict, dict, dict]:
     ]
     peer_ns = float((clock[-1].get("offset_ms") or 0.0) * 1e6) if clock else 0.0
     if rx:
-        dec = [SlaveToMaster.from_wire(m.data) for m in rx]
+        dec = [SlaveToMaster.from_log(m.data) for m in rx]
         ts = np.array([d.t_send_ns for d in dec], dtype=np.int64) - int(round(peer_ns))
         order = np.argsort(ts)
         fe = np.array([d.f_e for d in dec])

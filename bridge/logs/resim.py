@@ -14,12 +14,21 @@ import math
 from pathlib import Path
 from typing import Any
 
+import msgpack
+
 from bridge.control.limits import SafetyLimits
 from bridge.control.params import ControlParams
 from bridge.control.station import MasterStation, MasterTick, SlaveStation, SlaveTick
 from bridge.logs.reader import iter_ticks, read_log
 from bridge.logs.session import WIRE_TOPICS
-from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3, WireMessage
+from bridge.wire.messages import (
+    OLDEST_LOG_VERSION,
+    SCHEMA_VERSION,
+    MasterToSlave,
+    SlaveToMaster,
+    Vec3,
+    WireMessage,
+)
 
 MASTER_OUTPUTS = ("f_m", "f_md", "jump", "mode", "k_md", "x_ref", "E_m")
 SLAVE_OUTPUTS = ("x_sd", "mode", "k", "segment")
@@ -85,6 +94,17 @@ def _diff(a: Any, b: Any) -> float:
     return float(a != b)
 
 
+def _version(data: bytes) -> int:
+    """The schema version a recorded wire message was written in (this one's if unreadable:
+    the byte comparison then reports the difference)."""
+    try:
+        v = msgpack.unpackb(data)[0]
+    except Exception:  # msgpack raises several unrelated types
+        return SCHEMA_VERSION
+    ok = type(v) is int and OLDEST_LOG_VERSION <= v <= SCHEMA_VERSION
+    return v if ok else SCHEMA_VERSION
+
+
 def resim(path: str | Path) -> dict[str, Any]:
     """Re-run every role's station in the log; per role, the largest difference per
     signal."""
@@ -100,7 +120,7 @@ def resim(path: str | Path) -> dict[str, Any]:
         role = m.metadata.get("role")
         if m.topic in ("/m2s/state", "/s2m/state") and role in received:
             if m.metadata.get("direction") == "rx":
-                got = WIRE_TOPICS[m.topic].from_wire(m.data)
+                got = WIRE_TOPICS[m.topic].from_log(m.data)
                 # the arrival time goes into the station's clock echo
                 received[role][(got.boot, got.seq)] = (got, m.log_time - offset)
             elif m.metadata.get("direction") == "tx":
@@ -127,6 +147,9 @@ def resim(path: str | Path) -> dict[str, Any]:
             outputs, wire = SLAVE_OUTPUTS, "s2m bytes"
             if limits is not None and limits[1] is not None:
                 st.ctrl.set_limits(limits[0], limits[1])
+        # an older log's messages are compared in its own schema version
+        first = next(iter(sent[role].values()), None)
+        version = _version(first[0]) if first else SCHEMA_VERSION
         for tk in ticks:
             msg = None
             arrival: int | None = None
@@ -163,7 +186,7 @@ def resim(path: str | Path) -> dict[str, Any]:
             for name in outputs:
                 note(name, _diff(getattr(rec, name), tk[name]), t)
             recorded = sent[role].get(t + offset, [])
-            mine = [st.sent.to_wire()] if st.sent is not None else []
+            mine = [st.sent.to_wire_as(version)] if st.sent is not None else []
             if recorded or mine:
                 note(wire, float(mine != recorded), t)
             n_cmp += 1

@@ -20,6 +20,7 @@ from bridge.logs.columns import (
 from bridge.logs.reader import NotMcapError, read_log, scan_log
 from bridge.logs.session import TICKS, WIRE_TOPICS, clock_schema, tick_schema
 from bridge.logs.writer import ChannelSpec, Recorder
+from bridge.wire.messages import SCHEMA_VERSION
 
 
 def _progress_bar(path: str | Path, desc: str, enabled: bool = True):
@@ -241,8 +242,11 @@ def export_foxglove(path: str | Path, out: str | Path) -> dict:
     for m in msgs:
         if m.topic in WIRE_TOPICS:
             cls = WIRE_TOPICS[m.topic]
+            values = msgpack.unpackb(m.data)
+            version = values[0] if type(values[0]) is int else SCHEMA_VERSION
             fields = [("schema_version", "int"), ("tag", "int")] + [
-                (n, k) for n, k, _, _ in cls.SPEC
+                (n, k)
+                for n, k, _, _ in cls.spec_of(version)  # an older log: its fields
             ]
             topic = f"/{m.metadata.get('role', 'bus')}/{m.metadata.get('direction', '')}{m.topic}"
             title = f"ammt.{cls.__name__}"
@@ -282,7 +286,7 @@ def export_foxglove(path: str | Path, out: str | Path) -> dict:
             chans[key] = rec.channel(
                 ChannelSpec(topic, title, _object_schema(title, fields), encoding="json")
             )
-        obj = _as_object(fields, msgpack.unpackb(m.data))
+        obj = _as_object(fields, values)
         rec.write(chans[key], m.log_time, json.dumps(obj).encode(), m.publish_time, m.sequence)
         counts[topic] += 1
     rec.close()

@@ -16,7 +16,7 @@ import math
 import operator
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import ClassVar, Protocol, TypeAlias, TypeVar
+from typing import Any, ClassVar, Protocol, TypeAlias, TypeVar
 
 import msgpack
 
@@ -25,6 +25,9 @@ Vec3 = tuple[float, float, float]
 SCHEMA_VERSION = 3
 """2: m2s and s2m carry the clock echo (`t_echo_ns`, `t_echo_rx_ns`). 3: m2s carries the
 master watchdog's `scale`."""
+OLDEST_LOG_VERSION = 2
+"""The oldest schema version whose recorded messages `from_log` reads (the fields a later
+version added are listed in each message's `SINCE`)."""
 MAX_MESSAGE_BYTES = 512
 
 # Field ranges: physical bounds that no real session of this system exceeds but that exclude
@@ -196,6 +199,9 @@ class _Wire:
     """`_fast_validator(SPEC)`, made with the class."""
     _VALUES: ClassVar[Callable[[object], tuple[object, ...]]]
     """The SPEC fields' values of an instance, in order."""
+    SINCE: ClassVar[dict[str, int]] = {}
+    """Fields added after `OLDEST_LOG_VERSION`, by the schema version that added them; an
+    older message lacks them, and they need a default."""
 
     def __init_subclass__(cls, **kwargs: object) -> None:
         super().__init_subclass__(**kwargs)
@@ -210,27 +216,60 @@ class _Wire:
         )
         return packed
 
+    def to_wire_as(self, version: int) -> bytes:
+        """This message as schema `version` (`OLDEST_LOG_VERSION` to `SCHEMA_VERSION`)
+        encoded it, without the fields added since: re-simulation compares an older log's
+        recorded bytes with its own in the log's version."""
+        if version == SCHEMA_VERSION:
+            return self.to_wire()
+        if not OLDEST_LOG_VERSION <= version < SCHEMA_VERSION:
+            raise ValueError(f"schema version {version!r} is not one ammt writes or reads")
+        values = (getattr(self, f[0]) for f in type(self).spec_of(version))
+        packed: bytes = msgpack.packb((version, self.TAG, *values), use_bin_type=True)
+        return packed
+
+    @classmethod
+    def spec_of(cls, version: int) -> tuple[tuple[str, str, float, float], ...]:
+        """The fields a message of schema `version` carries, in order."""
+        return tuple(f for f in cls.SPEC if cls.SINCE.get(f[0], 0) <= version)
+
+    @classmethod
+    def from_log(cls: type[W], data: bytes) -> W:
+        """A recorded message of this schema version or an older one down to
+        `OLDEST_LOG_VERSION`, so that logs stay readable (report, resim, replay, export):
+        a field the message's version lacks takes its default. Live receivers use
+        `from_wire`, which accepts this version only. WireError as `from_wire`."""
+        obj = _unpack(data)
+        version = obj[0] if type(obj) is list and obj else None
+        if version == SCHEMA_VERSION or type(version) is not int:
+            return cls.from_wire(data)
+        if not OLDEST_LOG_VERSION <= version < SCHEMA_VERSION:
+            raise WireError(
+                "version",
+                f"schema version {version!r}; logs of {OLDEST_LOG_VERSION} to "
+                f"{SCHEMA_VERSION} are read",
+            )
+        spec = cls.spec_of(version)
+        if len(obj) != 2 + len(spec):
+            raise WireError(
+                "shape", f"expected an array of {2 + len(spec)} for {cls.__name__} v{version}"
+            )
+        if obj[1] != cls.TAG or type(obj[1]) is not int:
+            raise WireError("shape", f"tag {obj[1]!r} is not {cls.__name__}")
+        fields = zip(spec, obj[2:], strict=True)
+        return cls(**{n: _check(n, k, lo, hi, v) for (n, k, lo, hi), v in fields})
+
     @classmethod
     def from_wire(cls: type[W], data: bytes) -> W:
-        if len(data) > MAX_MESSAGE_BYTES:
-            raise WireError("size", f"{len(data)} bytes > {MAX_MESSAGE_BYTES}")
-        try:
-            obj = msgpack.unpackb(
-                data,
-                raw=False,
-                use_list=True,
-                max_bin_len=0,
-                max_str_len=256,
-                max_array_len=32,
-                max_map_len=32,
-                max_ext_len=0,
-            )
-        except Exception as e:  # msgpack raises several unrelated types
-            raise WireError("undecodable", f"{type(e).__name__}") from None
-        if type(obj) is not list or len(obj) != 2 + len(cls.SPEC):
-            raise WireError("shape", f"expected an array of {2 + len(cls.SPEC)} for {cls.__name__}")
+        obj = _unpack(data)
+        n = 2 + len(cls.SPEC)
+        if type(obj) is not list or not obj:
+            raise WireError("shape", f"expected an array of {n} for {cls.__name__}")
         if obj[0] != SCHEMA_VERSION or type(obj[0]) is not int:
+            # before the length: another version's message says so, not just "shape"
             raise WireError("version", f"schema version {obj[0]!r}, expected {SCHEMA_VERSION}")
+        if len(obj) != n:
+            raise WireError("shape", f"expected an array of {n} for {cls.__name__}")
         if obj[1] != cls.TAG or type(obj[1]) is not int:
             raise WireError("shape", f"tag {obj[1]!r} is not {cls.__name__}")
         values = cls._VALIDATE(*obj[2:])
@@ -238,6 +277,25 @@ class _Wire:
             fields = zip(cls.SPEC, obj[2:], strict=True)
             return cls(*(_check(n, k, lo, hi, v) for (n, k, lo, hi), v in fields))
         return cls(*values)
+
+
+def _unpack(data: bytes) -> Any:
+    """msgpack-decoded `data` within the wire's size limits, else WireError."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError("size", f"{len(data)} bytes > {MAX_MESSAGE_BYTES}")
+    try:
+        return msgpack.unpackb(
+            data,
+            raw=False,
+            use_list=True,
+            max_bin_len=0,
+            max_str_len=256,
+            max_array_len=32,
+            max_map_len=32,
+            max_ext_len=0,
+        )
+    except Exception as e:  # msgpack raises several unrelated types
+        raise WireError("undecodable", f"{type(e).__name__}") from None
 
 
 @dataclass(slots=True)
@@ -284,6 +342,7 @@ class MasterToSlave(_Wire):
         ("t_echo_rx_ns", "int", 0, INT_MAX),
         ("scale", "float", 0.0, 1.0),
     )
+    SINCE: ClassVar[dict[str, int]] = {"scale": 3}
 
 
 @dataclass(slots=True)
