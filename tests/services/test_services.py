@@ -315,6 +315,8 @@ def test_link_shim_jitter_and_loss_through_zenoh(pair_factory, tmp_path):
     d = (a[:, 2] - a[:, 1]) * 1e-6
     q25, q50, q75 = np.percentile(d, [25, 50, 75])
     sigma = (q75 - q25) / 1.349  # the normal's std from its IQR
-    assert 49.5 < q50 < 53.0, q50  # 50 ms plus transport and scheduling
+    # 50 ms plus transport and scheduling: at most 5 ms late, as the other two-process
+    # tests allow (a full suite on 2 cores measured 53.1 ms and 53.7 ms)
+    assert 49.5 < q50 < 55.0, q50
     assert 4.2 < sigma < 5.8, sigma
     assert d.min() > 20.0  # 6 sigma below the mean: no message skipped the delay
