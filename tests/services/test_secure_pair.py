@@ -157,10 +157,13 @@ def test_the_secure_demo_is_stable_with_the_plain_demo_s_delays(tmp_path):
     assert secure["stable"] and secure["max_force_jump_N"] < 1e-9
     assert secure["rejected"] == 0
     for k in ("delay_m2s_ms_p50", "delay_s2m_ms_p50"):
-        # TLS and the MAC add under 1 ms to the plain run's delay, or to the shim's 50 ms
-        # when load slowed the plain run (CI: plain 55.6 ms, secure 52.0 ms), and the shim
-        # delays by its 50 ms
-        assert 49.0 < secure[k] < max(plain[k], 50.0) + 1.0, (k, secure[k], plain[k])
+        # both at the shim's 50 ms, at most 1 ms early and 5 ms late, as the other
+        # two-process tests allow: TLS and the MAC cost microseconds (benchmarks/latency.py),
+        # while two demos run one after the other on a loaded machine differ by milliseconds
+        # (CI: plain 55.6 ms and secure 52.0 ms; plain 51.5 ms and secure 52.9 ms), so a
+        # tighter comparison of the two runs measured the load, not the security
+        for run in (plain, secure):
+            assert 49.0 < run[k] < 55.0, (k, secure[k], plain[k])
     print(
         "plain m2s/s2m p50 {:.2f}/{:.2f} ms, secure {:.2f}/{:.2f} ms".format(
             plain["delay_m2s_ms_p50"],
