@@ -240,43 +240,44 @@ class _Wire:
         a field the message's version lacks takes its default. Live receivers use
         `from_wire`, which accepts this version only. WireError as `from_wire`."""
         obj = _unpack(data)
-        version = obj[0] if type(obj) is list and obj else None
-        if version == SCHEMA_VERSION or type(version) is not int:
-            return cls.from_wire(data)
-        if not OLDEST_LOG_VERSION <= version < SCHEMA_VERSION:
+        if type(obj) is not list or not obj:
+            raise WireError("shape", f"expected an array for {cls.__name__}")
+        v = obj[0]
+        if type(v) is not int or not OLDEST_LOG_VERSION <= v <= SCHEMA_VERSION:
             raise WireError(
                 "version",
-                f"schema version {version!r}; logs of {OLDEST_LOG_VERSION} to "
-                f"{SCHEMA_VERSION} are read",
+                f"schema version {v!r}; logs of {OLDEST_LOG_VERSION} to {SCHEMA_VERSION} are read",
             )
-        spec = cls.spec_of(version)
-        if len(obj) != 2 + len(spec):
-            raise WireError(
-                "shape", f"expected an array of {2 + len(spec)} for {cls.__name__} v{version}"
-            )
-        if obj[1] != cls.TAG or type(obj[1]) is not int:
-            raise WireError("shape", f"tag {obj[1]!r} is not {cls.__name__}")
-        fields = zip(spec, obj[2:], strict=True)
-        return cls(**{n: _check(n, k, lo, hi, v) for (n, k, lo, hi), v in fields})
+        return cls._from_array(obj, v)
 
     @classmethod
     def from_wire(cls: type[W], data: bytes) -> W:
         obj = _unpack(data)
-        n = 2 + len(cls.SPEC)
         if type(obj) is not list or not obj:
-            raise WireError("shape", f"expected an array of {n} for {cls.__name__}")
+            raise WireError("shape", f"expected an array of {2 + len(cls.SPEC)} for {cls.__name__}")
         if obj[0] != SCHEMA_VERSION or type(obj[0]) is not int:
             # before the length: another version's message says so, not just "shape"
             raise WireError("version", f"schema version {obj[0]!r}, expected {SCHEMA_VERSION}")
-        if len(obj) != n:
-            raise WireError("shape", f"expected an array of {n} for {cls.__name__}")
+        return cls._from_array(obj, SCHEMA_VERSION)
+
+    @classmethod
+    def _from_array(cls: type[W], obj: list[Any], version: int) -> W:
+        """The message from its decoded array (version already checked): length and tag,
+        then every field checked; this version's through the generated validator."""
+        spec = cls.SPEC if version == SCHEMA_VERSION else cls.spec_of(version)
+        if len(obj) != 2 + len(spec):
+            old = "" if version == SCHEMA_VERSION else f" v{version}"
+            raise WireError(
+                "shape", f"expected an array of {2 + len(spec)} for {cls.__name__}{old}"
+            )
         if obj[1] != cls.TAG or type(obj[1]) is not int:
             raise WireError("shape", f"tag {obj[1]!r} is not {cls.__name__}")
-        values = cls._VALIDATE(*obj[2:])
-        if values is None:
-            fields = zip(cls.SPEC, obj[2:], strict=True)
-            return cls(*(_check(n, k, lo, hi, v) for (n, k, lo, hi), v in fields))
-        return cls(*values)
+        if version == SCHEMA_VERSION:
+            values = cls._VALIDATE(*obj[2:])
+            if values is not None:
+                return cls(*values)
+        fields = zip(spec, obj[2:], strict=True)
+        return cls(**{n: _check(n, k, lo, hi, v) for (n, k, lo, hi), v in fields})
 
 
 def _unpack(data: bytes) -> Any:
