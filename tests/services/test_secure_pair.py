@@ -15,6 +15,7 @@ from pairs import wait_for
 
 from bridge.app.demo import free_port
 from bridge.net.certs import init_certs
+from bridge.net.pairing import REJECT_KINDS
 from bridge.net.security import SecurityConfig
 from bridge.net.transport import TransportConfig, TransportError, open_session
 
@@ -50,6 +51,11 @@ def status(s: zenoh.Session, pair: str, role: str) -> dict | None:
         if r.ok is not None:
             return json.loads(r.ok.payload.to_bytes())
     return None
+
+
+def wire_rejects(inbox: dict) -> int:
+    """Rejects by the wire check and the MAC (kinds outside the pairing rules)."""
+    return sum(n for k, n in inbox["rejected"].items() if k not in REJECT_KINDS)
 
 
 def test_only_the_master_certificate_reaches_the_slave(tmp_path):
@@ -118,8 +124,11 @@ def test_only_the_master_certificate_reaches_the_slave(tmp_path):
                     s.close()
             after = status(op, pair, "slave")
             assert after is not None
-            rej_before = sum(before["rejected"].values())
-            rej_after = sum(after["m2s"]["rejected"].values())
+            # the forged bytes would be rejected by the wire check (undecodable), never by
+            # the pairing rules: those count the real master's messages, of which a loaded
+            # machine can drop some (a fresh-clone run had one "seq-jump" of 2597)
+            rej_before = wire_rejects(before)
+            rej_after = wire_rejects(after["m2s"])
             assert rej_after == rej_before, after["m2s"]  # not one of the 600 arrived
             assert after["m2s"]["received"] > before["received"]  # the master's still do
         finally:
