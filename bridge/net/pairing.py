@@ -102,13 +102,22 @@ class PeerFilter:
 
     def pair(self, boot: int, next_seq: int, now_ns: int) -> None:
         """Listen to incarnation `boot` from now on, whose next message is `next_seq`. The
-        same incarnation again keeps its age reference."""
-        if boot != self.peer_boot:
+        same incarnation again keeps its age reference, and what was accepted from it: a
+        request that waited (a stalled receiver answers the queued ones) names a number
+        below messages already taken, which must not become acceptable again, and the
+        sequence allowance still counts from the last message accepted, so the messages
+        sent while the request waited are not a "seq-jump"."""
+        same = boot == self.peer_boot and self.last_accept_ns is not None
+        if not same:
             self.min_delay_ns = None
         self.peer_boot = boot
-        self.last_seq = next_seq - 1
         self.paired_seq = next_seq
-        self.paired_ns = self.last_accept_ns = now_ns
+        self.paired_ns = now_ns
+        if same and self.last_seq >= next_seq - 1:
+            return
+        self.last_seq = next_seq - 1
+        if not same:
+            self.last_accept_ns = now_ns
 
     def unpair(self) -> None:
         self.peer_boot = None

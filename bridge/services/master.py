@@ -351,16 +351,19 @@ class MasterService(ServiceBase):
         """Handshake with the slave (`bridge.net.pairing`); True once paired. A refusal (a
         slave paired with another live master, another scheme) ends the run with its
         reason."""
-        cfg = self.cfg
-        req = PairRequest(self.boot, cfg.control.scheme.value, self.params_digest, self._next_seq())
+        scheme = self.cfg.control.scheme.value
+        auth_request, auth_reply = self.auth("pair-request"), self.auth("pair-reply")
         try:
+            # a request afresh each attempt: it names the next sequence number as of now
+            # (a request made before seconds of retries names one the slave would take
+            # the master's next messages to jump far past)
             reply = wait_paired(
                 lambda: request_pairing(
                     ep.session,
                     ep.keys.root,
-                    req,
-                    self.auth("pair-request"),
-                    self.auth("pair-reply"),
+                    PairRequest(self.boot, scheme, self.params_digest, self._next_seq()),
+                    auth_request,
+                    auth_reply,
                 ),
                 timeout_s,
                 stop,

@@ -57,6 +57,35 @@ def test_sequence_may_advance_as_fast_as_time_allows():
     assert f.check(7, 100 + 1500, 0, 1000 * MS) is None
 
 
+def test_a_request_that_waited_does_not_rewind_the_same_incarnation():
+    """A stalled slave answers a queued re-pairing request of its own master: the request
+    names the sequence number of when it was made. Taken as it stands, it would make
+    messages already accepted acceptable again, and the master's messages of the stall
+    a "seq-jump" (a fresh-clone run rejected one of 2597 this way)."""
+    f = PeerFilter(max_rate_hz=4000.0, max_age_ns=0)
+    f.pair(boot=7, next_seq=100, now_ns=0)
+    for i in range(200):  # 1 kHz for 0.2 s
+        assert f.check(7, 100 + i, i * MS, i * MS) is None
+    # stalled 2.6 s; then the request made at 0.2 s (next seq 300) is answered
+    f.pair(boot=7, next_seq=300, now_ns=2800 * MS)
+    assert f.check(7, 250, 250 * MS, 2800 * MS) is not None  # taken before: not again
+    # the master sent on through the stall: its newest message is accepted
+    assert f.check(7, 2900, 2800 * MS, 2801 * MS) is None
+    # a request newer than what was taken moves the sequence on as before
+    f.pair(boot=7, next_seq=5000, now_ns=2802 * MS)
+    assert f.check(7, 4000, 2802 * MS, 2803 * MS) is not None
+    assert f.check(7, 5000, 2803 * MS, 2804 * MS) is None
+
+
+def test_a_new_incarnation_starts_at_the_number_its_request_names():
+    f = PeerFilter(max_rate_hz=4000.0, max_age_ns=0)
+    f.pair(boot=7, next_seq=100, now_ns=0)
+    assert f.check(7, 4000, 0, 500 * MS) is None
+    f.pair(boot=8, next_seq=3, now_ns=600 * MS)  # a restarted master numbers from 1
+    assert f.check(8, 3, 600 * MS, 601 * MS) is None
+    assert f.check(8, 3 + 10_000, 601 * MS, 602 * MS) == "seq-jump"
+
+
 def test_a_message_that_waited_much_longer_than_the_fastest_is_silence():
     f = paired(max_age_ms=250.0)
     # clocks differ by an unknown offset: only the excess over the fastest delay counts
