@@ -10,13 +10,25 @@ its default MCAP log at least 50x; each repetition also runs the logged simulati
 wall time includes writing the last batches and finishing the file), and the median
 factors of both and their ratio are printed (`--no-logged` skips it).
 
-    python benchmarks/sim_speed.py [--repeat 5] [--no-logged]
+`--against REV` also times the simulator of another revision of this repository (say the
+one an issue's figures were measured with), interleaved with this one's, each repetition
+in a child process running that revision's code (`git archive` into a temporary
+directory): the machine's speed drifts by tens of per cent between runs, so a figure
+measured another day is no baseline. Both are timed alike, around the whole `simulate`
+call (set-up, metrics and, logged, closing the file included).
+
+    python benchmarks/sim_speed.py [--repeat 5] [--no-logged] [--against e946e60]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -43,17 +55,95 @@ def bare_loop(duration_s: float, master_hz: float, slave_hz: float) -> float:
     return time.perf_counter() - w0
 
 
+CFG = dict(
+    scheme="adaptive", task="press", env="quadratic", delay_ms=100.0, duration_s=10.0, seed=0
+)
+
+CHILD = """
+import json, sys, time
+from bridge.sim import SimConfig, simulate
+cfg, log = json.loads(sys.argv[1]), sys.argv[2]
+simulate(SimConfig(**cfg))  # imports and first-call costs out of the figures
+w0 = time.perf_counter()
+simulate(SimConfig(**cfg))
+w1 = time.perf_counter()
+if log:
+    simulate(SimConfig(**cfg), log_path=log)
+w2 = time.perf_counter()
+print(json.dumps([w1 - w0, w2 - w1 if log else None]))
+"""
+
+
+def checkout(rev: str, into: Path) -> Path:
+    """The tree of `rev` (this repository's) extracted under `into`."""
+    repo = Path(__file__).resolve().parent.parent
+    tar = subprocess.run(
+        [
+            "git",
+            "-C",
+            str(repo),
+            "archive",
+            "--format=tar",
+            rev,
+            "bridge",
+            "sim_backends",
+            "devices",
+        ],
+        capture_output=True,
+        check=False,
+    )
+    if tar.returncode != 0:
+        sys.exit(f"sim_speed: cannot read revision {rev!r}: {tar.stderr.decode().strip()}")
+    dest = into / f"rev-{rev}"
+    dest.mkdir()
+    tar_path = into / "rev.tar"
+    tar_path.write_bytes(tar.stdout)
+    with tarfile.open(tar_path) as tf:
+        tf.extractall(dest, filter="data")
+    return dest
+
+
+def time_revision(tree: Path, log: Path | None) -> tuple[float, float | None]:
+    """(no-log, logged) wall time of one `simulate` call each, by the code in `tree`."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, json.dumps(CFG), str(log or "")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tree,
+        check=False,
+    )
+    if out.returncode != 0:
+        sys.exit(f"sim_speed: the other revision failed: {out.stderr.strip()[-2000:]}")
+    a, b = json.loads(out.stdout.strip().splitlines()[-1])
+    return a, b
+
+
+def whole_call(log: Path | None) -> float:
+    w0 = time.perf_counter()
+    simulate(SimConfig(**CFG), log_path=log)
+    return time.perf_counter() - w0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-logged", dest="logged", action="store_false")
-    args = ap.parse_args()
-    cfg = dict(
-        scheme="adaptive", task="press", env="quadratic", delay_ms=100.0, duration_s=10.0, seed=0
+    ap.add_argument(
+        "--against",
+        metavar="REV",
+        help="also time this git revision's simulator, interleaved (see above)",
     )
+    args = ap.parse_args()
+    cfg = CFG
     sim_walls, bare_walls = [], []
     log_walls: list[float] = []
     tmp = tempfile.TemporaryDirectory()
+    tree = checkout(args.against, Path(tmp.name)) if args.against else None
+    # whole calls, ours and the other revision's: {no-log, logged} -> walls
+    ours: dict[str, list[float]] = {"no-log": [], "logged": []}
+    theirs: dict[str, list[float]] = {"no-log": [], "logged": []}
     for i in range(args.repeat):
         r = simulate(SimConfig(**cfg))
         sim_walls.append(r.wall_s)
@@ -67,6 +157,23 @@ def main() -> None:
             f"run {i + 1}/{args.repeat}: sim {r.wall_s:.3f} s, bare loop {bare_walls[-1]:.4f} s",
             flush=True,
         )
+        if tree is not None:
+            log = Path(tmp.name) / f"other{i}.mcap" if args.logged else None
+            a, b = time_revision(tree, log)
+            theirs["no-log"].append(a)
+            ours["no-log"].append(whole_call(None))
+            if b is not None:
+                theirs["logged"].append(b)
+                ours["logged"].append(whole_call(Path(tmp.name) / f"ours{i}.mcap"))
+            print(
+                f"  whole calls: this {ours['no-log'][-1]:.3f} s, {args.against} {a:.3f} s"
+                + (
+                    f"; logged this {ours['logged'][-1]:.3f} s, {args.against} {b:.3f} s"
+                    if b is not None
+                    else ""
+                ),
+                flush=True,
+            )
     sim = statistics.median(sim_walls)
     bare = statistics.median(bare_walls)
     print("simulated 10.0 s at 4 kHz (40000 master + 4500 slave ticks), 100 ms delay")
@@ -85,6 +192,15 @@ def main() -> None:
             f"{(logged - sim) / (44500 + 29000) * 1e6:.2f} us per record "
             "(44 500 tick + 29 000 wire)"
         )
+    if tree is not None:
+        print(f"against {args.against}, whole simulate calls, medians (same run, interleaved):")
+        for k in ("no-log", "logged"):
+            if ours[k]:
+                me, them = statistics.median(ours[k]), statistics.median(theirs[k])
+                print(
+                    f"  {k:7s} this {10.0 / me:.1f}x, {args.against} {10.0 / them:.1f}x real time:"
+                    f" {them / me:.2f} times as fast"
+                )
     tmp.cleanup()
 
 
