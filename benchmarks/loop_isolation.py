@@ -78,7 +78,10 @@ def line(isolation: str, rate_hz: float, r: dict) -> str:
         f"  overruns {lp.get('overruns', 0):4d} ({frac:.3%})"
         f"  | worst second (t={w.get('t_s', 0):.0f} s) p99 {w.get('lateness_us_p99', 0):8.2f}"
         f"  max {w.get('lateness_us_max', 0):7.0f} us  overruns {w.get('overruns', 0):3d}"
-        f"  | {'meets' if target_ok else 'misses'} target"
+        + (f"  steal {w['steal_ms']:.0f} ms" if "steal_ms" in w else "")
+        + (f" (run {run['steal_ms']:.0f} ms)" if "steal_ms" in run else "")
+        + "  "
+        f"| {'meets' if target_ok else 'misses'} target"
         f"  | watchdog events {r['demo'].get('watchdog_events')}  [{sched}]"
     )
 

@@ -596,6 +596,12 @@ def timing_verdict(summary: dict, target_hz: float) -> tuple[str, list[str]]:
             f"master overruns {over:.2%} of periods > {OVERRUN_MAX_FRACTION:.1%}"
             f" ({summary.get('master_overruns')})"
         )
+    worst = summary.get("master_worst_second") or {}
+    if reasons and worst.get("steal_ms"):
+        reasons.append(
+            f"in the worst second (t={worst.get('t_s', 0):.0f} s) the hypervisor ran other"
+            f" guests for {worst['steal_ms']:.0f} ms of this machine's CPU time (steal)"
+        )
     events = summary.get("watchdog_events") or 0
     if events > 0:
         reasons.append(f"{events} watchdog event{'s' if events != 1 else ''}")
@@ -650,7 +656,10 @@ def _worst(loop: dict) -> dict | None:
     if not w:
         return None
     keys = ("t_s", "lateness_us_p50", "lateness_us_p99", "lateness_us_max", "overruns")
-    return {k: w.get(k) for k in keys}
+    out = {k: w.get(k) for k in keys}
+    if "steal_ms" in w:  # a virtual machine's host running other guests then
+        out["steal_ms"] = w["steal_ms"]
+    return out
 
 
 def round_floats(obj: Any, digits: int = 6) -> Any:
@@ -714,6 +723,7 @@ def merge_summaries(
         "master_overruns": loop.get("overruns"),
         "master_overrun_fraction": (loop.get("run") or {}).get("overrun_fraction"),
         "master_worst_second": _worst(loop),
+        "steal_ms": (loop.get("run") or {}).get("steal_ms"),
         "master_isolation": ms.get("isolation", "thread"),
         "master_servo": {
             k: v

@@ -66,6 +66,7 @@ from collections.abc import Callable
 from multiprocessing import shared_memory
 from typing import Any
 
+from bridge.services.steal import StealMeter
 from bridge.wire.clock import SHIFT_NS
 from devices.interfaces import DeviceError
 
@@ -567,6 +568,11 @@ class LoopView:
         self.t_last_ns: int | None = None
         self._t_end: int | None = None
         self._lock = threading.Lock()
+        self.steal = StealMeter()
+        """The hypervisor's steal time, sampled as rows come in (`bridge.services.steal`):
+        the summary says how much of it fell in the worst second. The first sample is
+        taken now, before the loop's first tick, so that its first second is bracketed."""
+        self.steal.sample(time.monotonic_ns() + SHIFT_NS)
 
     def add(self, t_ns: list[int], lateness_ns: list[int], overruns: list[int]) -> None:
         with self._lock:
@@ -581,6 +587,7 @@ class LoopView:
             if overruns:
                 self.overruns = overruns[-1]
             self.run_stats.add(t_ns, lateness_ns, overruns)
+            self.steal.sample(time.monotonic_ns() + SHIFT_NS)
 
     def stats(self, window: int | None = 5000) -> dict[str, Any]:
         import numpy as np
@@ -602,13 +609,35 @@ class LoopView:
             if self.ticks:
                 out.update(self.run_stats.summary())
                 exact_run(out, lat, window)
+                self._add_steal(out)
         return out
+
+    def _add_steal(self, out: dict[str, Any]) -> None:
+        """The steal time over the run and in the worst second, where it is measured:
+        `steal_ms` (all CPUs) and `steal_ms_by_cpu`."""
+        from bridge.services.loop import WINDOW_NS
+
+        def put(d: dict[str, Any] | None, v: tuple[float, ...] | None) -> None:
+            if d is not None and v is not None:
+                d["steal_ms"] = round(sum(v), 3)
+                d["steal_ms_by_cpu"] = list(v)
+
+        put(out.get("run"), self.steal.whole())
+        w = out.get("worst_second")
+        t0 = self.run_stats.t0_ns
+        if w is not None and t0 is not None:
+            start = t0 + int(w["t_s"]) * WINDOW_NS
+            stop = start + WINDOW_NS
+            if self.t_last_ns is not None:  # the run's last second may end before 1 s
+                stop = min(stop, self.t_last_ns + self.period_ns)
+            put(w, self.steal.between(start, stop))
 
     def end(self) -> None:
         """After the run: the rate is over the ticks' span (one period after the last),
         not up to when the summary is written."""
         if self.t_last_ns is not None:
             self._t_end = self.t_last_ns + self.period_ns
+        self.steal.sample(time.monotonic_ns() + SHIFT_NS, force=True)
 
 
 # ---------------------------------------------------------------- the servo process

@@ -189,3 +189,30 @@ def test_overruns_over_a_tenth_of_a_percent_warn_and_the_worst_second_is_reporte
     assert s["verdict"] == "OK"
     line = verdict_line(s)
     assert "20 overruns" in line and "worst second p99 0.31 ms" in line
+
+
+def test_a_late_second_on_a_virtual_machine_names_the_hosts_steal_time():
+    ms, ss = summaries()
+    worst = {
+        "t_s": 9.0,
+        "ticks": 995,
+        "overruns": 18,
+        "lateness_us_p50": 2.0,
+        "lateness_us_p99": 900.0,
+        "lateness_us_max": 5500.0,
+        "steal_ms": 40.0,
+    }
+    ms["loop"].update(
+        overruns=18, run={"overrun_fraction": 18 / 14_000, "steal_ms": 60.0}, worst_second=worst
+    )
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert s["verdict"] == "WARN"
+    assert s["master_worst_second"]["steal_ms"] == 40.0 and s["steal_ms"] == 60.0
+    assert any("t=9 s" in r and "40 ms" in r and "steal" in r for r in s["verdict_reasons"])
+    # no steal in that second (or none measured): the late second is this machine's own
+    worst["steal_ms"] = 0.0
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert s["verdict"] == "WARN" and not any("steal" in r for r in s["verdict_reasons"])
+    del worst["steal_ms"]
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert "steal_ms" not in s["master_worst_second"]
