@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.control.params import ControlParams, Scheme
 from bridge.control.tasks import Phase
 from bridge.study.psychophysics import Observer, Percept, choose_first, perceive
 from bridge.study.staircase import Staircase, StaircaseSettings
@@ -64,6 +65,8 @@ RENDERINGS = (*SCHEMES, "ideal")
 SUBJECTS = 21
 JND_MASTER_RATE_HZ = 1000.0
 JND_RECORD_RATE_HZ = 500.0
+FMU_RATE_N_PER_S = ControlParams().fmu_rate_N_per_s
+"""mmt-fmu's force-update rate by default, the control parameters' (`--fmu-rate`)."""
 F_PRESS_RANGE = (2.5, 3.5)
 V_PRESS_RANGE = (0.020, 0.040)
 N_PRESSES = 2
@@ -96,6 +99,9 @@ class Item:
     keep_trials: bool = True
     master_rate_hz: float = JND_MASTER_RATE_HZ
     record_rate_hz: float = JND_RECORD_RATE_HZ
+    fmu_rate_N_per_s: float = FMU_RATE_N_PER_S
+    """mmt-fmu's limit on how fast the rendered force follows a model update
+    (`ControlParams.fmu_rate_N_per_s`); the other renderings ignore it."""
 
 
 @dataclass
@@ -219,13 +225,14 @@ def explore_sim(
 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """One object through the teleoperation loop: the scheme, the delay, the object at the
     slave, the explorer at the master. Returns (f_m, x_m, finished)."""
-    from bridge.control.params import Scheme
     from bridge.sim.simulator import SimConfig, simulate
 
     duration = exploration_time(presses, k_e, subject.stiffness()[2], 0.010)
     duration += len(presses) * 8.0 * item.delay_ms * 1e-3
+    scheme = Scheme(item.rendering)
     cfg = SimConfig(
-        scheme=Scheme(item.rendering),
+        scheme=scheme,
+        params=ControlParams(scheme=scheme, fmu_rate_N_per_s=item.fmu_rate_N_per_s),
         task="press",
         environment=QuadraticObject(k_e=k_e),
         delay_ms=item.delay_ms,
@@ -355,8 +362,12 @@ class JndConfig:
     jobs: int | None = None
     show_bar: bool = True
     staircase: StaircaseSettings = field(default_factory=StaircaseSettings)
+    fmu_rate_N_per_s: float = FMU_RATE_N_PER_S
 
     def __post_init__(self) -> None:
+        r = self.fmu_rate_N_per_s
+        if not (math.isfinite(r) and 0.0 < r <= 1e6):
+            raise ValueError(f"fmu_rate_N_per_s = {r!r}: must be in (0, 1e6] N/s")
         if self.subjects < 1:
             raise ValueError(f"subjects = {self.subjects}: must be at least 1")
         if not self.delays_ms:
@@ -387,6 +398,7 @@ def _grid(cfg: JndConfig, renderings: Sequence[str], **kw: object) -> list[Item]
             slave=cfg.slave,
             staircase=cfg.staircase,
             keep_trials=True,
+            fmu_rate_N_per_s=cfg.fmu_rate_N_per_s,
         )
         for r in renderings
         for d in cfg.delays_ms
@@ -530,6 +542,7 @@ def run_experiment(cfg: JndConfig, out: Path) -> dict:
                 slave=cfg.slave,
                 staircase=cfg.staircase,
                 zero_trials=ZERO_TRIALS,
+                fmu_rate_N_per_s=cfg.fmu_rate_N_per_s,
             )
             for i in range(cfg.subjects)
         ]
@@ -562,6 +575,7 @@ def run_experiment(cfg: JndConfig, out: Path) -> dict:
             "schemes": list(cfg.schemes),
             "slave": cfg.slave,
             "presses": cfg.presses,
+            "fmu_rate_N_per_s": cfg.fmu_rate_N_per_s,
             "master_rate_hz": JND_MASTER_RATE_HZ,
             "record_rate_hz": JND_RECORD_RATE_HZ,
             "staircase": dataclasses.asdict(cfg.staircase),
@@ -622,10 +636,10 @@ FELT_K_N_PER_MM2 = (0.025, 0.03, 0.05, 0.2, 2.0, 20.0)
 first comparison (2 N/mm^2) and one 10x stiffer."""
 
 
-def _felt_row(args: tuple[str, float, str, int]) -> list[float]:
-    rendering, delay, slave, seed = args
+def _felt_row(args: tuple[str, float, str, int, float]) -> list[float]:
+    rendering, delay, slave, seed, fmu_rate = args
     subject, _ = subject_of(seed, 0)
-    item = Item(rendering, delay, 0, seed=seed, slave=slave)
+    item = Item(rendering, delay, 0, seed=seed, slave=slave, fmu_rate_N_per_s=fmu_rate)
     row = []
     for k in FELT_K_N_PER_MM2:
         f, x, _ = _explore(item, subject, k * N_PER_MM2, [(3.0, 0.03), (3.0, 0.03)], 1)
@@ -644,7 +658,10 @@ def felt_table(cfg: JndConfig) -> dict:
     keys = [("ideal", cfg.delays_ms[0])] + [(s, d) for s in cfg.schemes for d in cfg.delays_ms]
     keys = list(dict.fromkeys(keys))
     rows = map_runs(
-        _felt_row, [(r, d, cfg.slave, cfg.seed) for r, d in keys], jobs=cfg.jobs, show_bar=False
+        _felt_row,
+        [(r, d, cfg.slave, cfg.seed, cfg.fmu_rate_N_per_s) for r, d in keys],
+        jobs=cfg.jobs,
+        show_bar=False,
     )
     return {
         "k_n_per_mm2": list(FELT_K_N_PER_MM2),
@@ -718,7 +735,12 @@ def render_markdown(s: dict) -> str:
         f"{c['subjects']} subjects, seed {c['seed']}, delays "
         f"{', '.join(f'{d:g}' for d in c['delays_ms'])} ms, "
         f"schemes {', '.join(c['schemes'])}, slave {c['slave']}, {c['presses']} presses per "
-        f"object, master {c['master_rate_hz']:g} Hz.",
+        f"object, master {c['master_rate_hz']:g} Hz"
+        + (
+            f", mmt-fmu rate {c['fmu_rate_N_per_s']:g} N/s."
+            if "mmt-fmu" in c["schemes"] and "fmu_rate_N_per_s" in c
+            else "."
+        ),
         "",
         "## JND medians and IQR (Fig. 19 analogue), N/mm^2",
         "",
@@ -762,7 +784,12 @@ def render_markdown(s: dict) -> str:
     ci, cz = s.get("control_ideal"), s.get("control_zero")
     if ci or cz:
         lines += ["", "## Controls", ""]
-    if ci:
+    if ci and "delays_ms" not in ci:  # its medians only: one delay was run
+        lines.append(
+            "- ideal rendering: not compared across delays (one delay run; the control "
+            "needs two, e.g. --delays 1,100)"
+        )
+    elif ci:
         lines.append(
             f"- ideal rendering, {ci['delays_ms'][0]:g} vs {ci['delays_ms'][1]:g} ms: Wilcoxon "
             f"p = {_fmt_p(ci['p'])} ({'pass' if ci['pass'] else 'FAIL'}: p > 0.05 wanted); "

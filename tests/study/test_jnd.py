@@ -70,6 +70,24 @@ def test_teleoperated_exploration_is_sensed() -> None:
     assert 300 < p.presses[0].slope < 2000  # the chord of a 0.1 N/mm^2 object at ~3 N
 
 
+def test_the_fmu_rate_is_how_fast_mmt_fmu_renders_an_update() -> None:
+    """`--fmu-rate` reaches the master: at 2 N/s the rendered force never rises faster
+    (per recorded sample), at 200 N/s it does; the adaptive scheme does not use it."""
+    subject, _ = subject_of(0, 0)
+    k = 0.1 * N_PER_MM2
+    press = [(3.0, 0.03)]
+    slow = explore_sim(Item("mmt-fmu", 1.0, 0, fmu_rate_N_per_s=2.0), subject, k, press, 1)
+    fast = explore_sim(Item("mmt-fmu", 1.0, 0, fmu_rate_N_per_s=200.0), subject, k, press, 1)
+    dt = 1.0 / Item("mmt-fmu", 1.0, 0).record_rate_hz
+    rise = [float(np.max(np.diff(f)) / dt) for f, _, _ in (slow, fast)]
+    assert rise[0] <= 2.0 * 1.001 < rise[1]
+    a = explore_sim(Item("adaptive", 1.0, 0, fmu_rate_N_per_s=2.0), subject, k, press, 1)
+    b = explore_sim(Item("adaptive", 1.0, 0), subject, k, press, 1)
+    assert np.array_equal(a[0], b[0])
+    with pytest.raises(ValueError, match="fmu_rate_N_per_s"):
+        JndConfig(fmu_rate_N_per_s=0.0)
+
+
 def test_run_experiment_writes_compact_results(tmp_path: Path) -> None:
     cfg = JndConfig(
         subjects=2,
@@ -92,6 +110,26 @@ def test_run_experiment_writes_compact_results(tmp_path: Path) -> None:
     assert len(j["jnd_n_per_mm2"]["ideal@1"]) == 2
     assert "Table 6" in (tmp_path / "results.md").read_text()
     assert s["table6"]["ideal"]["n"] == 4
+    assert j["config"]["fmu_rate_N_per_s"] == 10.0  # the control parameters' default
+
+
+def test_one_delay_runs_to_its_tables(tmp_path: Path) -> None:
+    """With one delay there is no delay control to compare: the results say so (the
+    tables were written after every staircase had run, and a crash there lost them)."""
+    cfg = JndConfig(
+        subjects=2,
+        presses=1,
+        delays_ms=(1.0,),
+        schemes=("ideal",),
+        plots=False,
+        jobs=1,
+        show_bar=False,
+        staircase=SHORT,
+    )
+    run_experiment(cfg, tmp_path)
+    md = (tmp_path / "results.md").read_text()
+    assert "not compared across delays (one delay run" in md
+    assert "zero difference: comparison chosen" in md
 
 
 @pytest.mark.parametrize(
@@ -106,6 +144,9 @@ def test_run_experiment_writes_compact_results(tmp_path: Path) -> None:
         ["--presses", "0"],
         ["--first-difference", "0"],
         ["--first-difference", "200"],
+        ["--fmu-rate", "0"],
+        ["--fmu-rate", "-3"],
+        ["--fmu-rate", "nan"],
     ],
 )
 def test_cli_bad_input_exits_2(argv: list[str], tmp_path: Path, capsys) -> None:

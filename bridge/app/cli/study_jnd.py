@@ -46,6 +46,7 @@ def cmd_jnd(args: argparse.Namespace) -> int:
             plots=not args.no_plot,
             jobs=args.jobs,
             staircase=staircase,
+            **({} if args.fmu_rate is None else {"fmu_rate_N_per_s": args.fmu_rate}),
         )
     except ValueError as e:
         raise ConfigError(f"ammt experiment jnd: {e}") from None
@@ -104,6 +105,14 @@ def add_jnd_parser(esub: argparse._SubParsersAction) -> None:
         metavar="N_PER_MM2",
         help="the staircase's first stiffness difference, N/mm^2 (default 1.975, the paper's; "
         "at most the 100 N/mm^2 cap)",
+    )
+    j.add_argument(
+        "--fmu-rate",
+        dest="fmu_rate",
+        type=finite_float(0.0, 1e6, lo_open=True, of="N/s"),
+        metavar="N_PER_S",
+        help="mmt-fmu's force-update rate: how fast its rendered force follows a model "
+        "update, N/s (default 10, the [control] fmu_rate_N_per_s of `ammt sim`)",
     )
     j.add_argument("--series", action="store_true", help="also write trials.csv (every trial)")
     j.add_argument(
