@@ -637,7 +637,8 @@ class LoopView:
         not up to when the summary is written."""
         if self.t_last_ns is not None:
             self._t_end = self.t_last_ns + self.period_ns
-        self.steal.sample(time.monotonic_ns() + SHIFT_NS, force=True)
+        with self._lock:
+            self.steal.sample(time.monotonic_ns() + SHIFT_NS, force=True)
 
 
 # ---------------------------------------------------------------- the servo process
