@@ -338,6 +338,18 @@ def realtime(rt_priority: int, cpu: int) -> dict[str, str]:
     return out
 
 
+def leave_realtime() -> None:
+    """Back to SCHED_OTHER once the loop is over (forces off, robot holding): what the
+    servo does next (closing the device, writing its report, the interpreter's exit, tens
+    of milliseconds) must not hold the other servo off its CPU (measured: the slave's loop
+    19-33 ms late when the master's servo ended at FIFO 80)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass  # not granted in the first place, or not Linux: nothing to leave
+
+
 def lock_memory() -> str:
     """mlockall(MCL_CURRENT | MCL_FUTURE): no page of the servo is paged out, and memory it
     maps later is faulted in when mapped, not when the tick first touches it."""
@@ -785,16 +797,19 @@ class _ServoRole:
             time.sleep(0.002)
 
     def _realtime(self, loop: Any, loop_cfg: Any) -> None:
-        """SCHED_FIFO and the CPU as configured (`realtime`); the shorter spin when FIFO
-        was granted; gc collected, frozen and disabled (`run` turns it back on)."""
+        """gc collected, frozen and disabled (`run` turns it back on); then SCHED_FIFO and
+        the CPU as configured (`realtime`); the shorter spin when FIFO was granted. The
+        collection comes first: a full collection at FIFO priority on the CPU the other
+        servo runs on held that servo off it (measured: the slave's loop 8.7 ms late when
+        the master's servo started)."""
+        gc.collect()
+        gc.freeze()
+        gc.disable()
         self.extras.update(realtime(loop_cfg.servo_rt_priority, loop_cfg.servo_cpu))
         if self.extras["sched"].startswith("SCHED_FIFO"):
             loop.spin_ns = min(loop.spin_ns, int(loop_cfg.fifo_spin_us * 1e3))
         self.extras["spin_us"] = loop.spin_ns / 1e3
         self.extras["gc"] = "frozen and disabled in the loop"
-        gc.collect()
-        gc.freeze()
-        gc.disable()
 
 
 class _NetworkView:
@@ -901,6 +916,7 @@ class MasterServo(_ServoRole):
                     finally:
                         device.set_force((0.0, 0.0, 0.0))
                         device.enable_force(False)
+                        leave_realtime()
                         gc.enable()
                         log_directly(f"{self.spec.role}-servo")
                     self.extras["end"] = reason
@@ -1120,6 +1136,7 @@ class SlaveServo(_ServoRole):
                         reason = self._loop(robot, sensor)
                     finally:
                         robot.hold()
+                        leave_realtime()
                         gc.enable()
                         log_directly(f"{self.spec.role}-servo")
                     self.extras["end"] = reason

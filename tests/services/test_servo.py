@@ -501,3 +501,27 @@ def test_slave_network_killed_the_robot_holds_and_the_servo_exits(tmp_path):
     # once it held for the silence, nothing more was commanded
     first_hold = lines.index("hold")
     assert not any(x.startswith("cmd ") for x in lines[first_hold:])
+
+
+def test_a_servo_leaves_sched_fifo_when_its_loop_is_over():
+    """After the loop (forces off, robot holding) the servo's last work (device close,
+    report, the interpreter's exit) runs at normal priority, not over the other servo on
+    its CPU. In a child process: this one's scheduling stays as it is."""
+    code = (
+        "import os\n"
+        "from bridge.services.servo import leave_realtime\n"
+        "try:\n"
+        "    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\n"
+        "except OSError:\n"
+        "    print('refused'); raise SystemExit\n"
+        "before = os.sched_getscheduler(0)\n"
+        "leave_realtime()\n"
+        "print(before == os.SCHED_FIFO, os.sched_getscheduler(0) == os.SCHED_OTHER)\n"
+        "leave_realtime()  # twice, or never granted: nothing to do, no error\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    ).stdout.strip()
+    if out == "refused":
+        pytest.skip("SCHED_FIFO is not granted here")
+    assert out == "True True"
