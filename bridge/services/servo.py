@@ -800,8 +800,9 @@ class _ServoRole:
         """gc collected, frozen and disabled (`run` turns it back on); then SCHED_FIFO and
         the CPU as configured (`realtime`); the shorter spin when FIFO was granted. The
         collection comes first: a full collection at FIFO priority on the CPU the other
-        servo runs on held that servo off it (measured: the slave's loop 8.7 ms late when
-        the master's servo started)."""
+        servo runs on holds that servo off it for as long as it takes (one demo before this
+        order had the slave's loop 8.7 ms late as the master's servo started; none of four
+        after)."""
         gc.collect()
         gc.freeze()
         gc.disable()
