@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import operator
+import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol, TypeAlias, TypeVar
@@ -189,6 +190,17 @@ def _fast_validator(
 W = TypeVar("W", bound="_Wire")
 
 
+_PACKERS = threading.local()
+"""Each thread's msgpack packer. `msgpack.packb` makes a packer per call, a third of the
+encode's time; a packer holds a buffer, so one is never shared between threads."""
+
+
+def _thread_packer() -> Callable[[object], bytes]:
+    pack: Callable[[object], bytes] = msgpack.Packer(use_bin_type=True, autoreset=True).pack
+    _PACKERS.pack = pack
+    return pack
+
+
 class _Wire:
     TAG: ClassVar[int]
     SPEC: ClassVar[tuple[tuple[str, str, float, float], ...]]
@@ -211,9 +223,11 @@ class _Wire:
             cls._VALUES = operator.attrgetter(*(f[0] for f in spec))
 
     def to_wire(self) -> bytes:
-        packed: bytes = msgpack.packb(
-            (SCHEMA_VERSION, self.TAG, *type(self)._VALUES(self)), use_bin_type=True
-        )
+        try:
+            pack = _PACKERS.pack
+        except AttributeError:
+            pack = _thread_packer()
+        packed: bytes = pack((SCHEMA_VERSION, self.TAG, *type(self)._VALUES(self)))
         return packed
 
     def to_wire_as(self, version: int) -> bytes:
