@@ -77,6 +77,18 @@ def test_a_request_that_waited_does_not_rewind_the_same_incarnation():
     assert f.check(7, 5000, 2803 * MS, 2804 * MS) is None
 
 
+def test_a_late_request_does_not_make_a_taken_message_acceptable_again():
+    """A request naming a number below what was taken since (it waited): a replay of a
+    message taken before, once the handshake's grace second is over, is still stale."""
+    f = PeerFilter(max_rate_hz=4000.0, max_age_ns=0)
+    f.pair(boot=7, next_seq=100, now_ns=0)
+    for i in range(200):
+        assert f.check(7, 100 + i, i * MS, i * MS) is None
+    f.pair(boot=7, next_seq=250, now_ns=2000 * MS)
+    assert f.check(7, 260, 260 * MS, 3500 * MS) == "stale"
+    assert f.check(7, 300, 3499 * MS, 3501 * MS) is None
+
+
 def test_a_new_incarnation_starts_at_the_number_its_request_names():
     f = PeerFilter(max_rate_hz=4000.0, max_age_ns=0)
     f.pair(boot=7, next_seq=100, now_ns=0)
