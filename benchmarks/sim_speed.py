@@ -13,9 +13,10 @@ factors of both and their ratio are printed (`--no-logged` skips it).
 `--against REV` also times the simulator of another revision of this repository (say the
 one an issue's figures were measured with), interleaved with this one's, each repetition
 in a child process running that revision's code (`git archive` into a temporary
-directory): the machine's speed drifts by tens of per cent between runs, so a figure
-measured another day is no baseline. Both are timed alike, around the whole `simulate`
-call (set-up, metrics and, logged, closing the file included).
+directory), and this checkout's the same way, in a child process of its own: the machine's
+speed drifts by tens of per cent between runs, so a figure measured another day is no
+baseline. Both are timed alike, around the whole `simulate` call (set-up, metrics and,
+logged, closing the file included), after one warm-up call of each kind.
 
     python benchmarks/sim_speed.py [--repeat 5] [--no-logged] [--against e946e60]
 """
@@ -35,6 +36,8 @@ from pathlib import Path
 
 from bridge.sim import SimConfig, simulate
 from bridge.wire.units import NS_PER_S
+
+HERE = Path(__file__).resolve().parent
 
 
 def bare_loop(duration_s: float, master_hz: float, slave_hz: float) -> float:
@@ -63,7 +66,10 @@ CHILD = """
 import json, sys, time
 from bridge.sim import SimConfig, simulate
 cfg, log = json.loads(sys.argv[1]), sys.argv[2]
-simulate(SimConfig(**cfg))  # imports and first-call costs out of the figures
+# imports and first-call costs out of the figures (the logged call's too: mcap, the writer)
+simulate(SimConfig(**cfg))
+if log:
+    simulate(SimConfig(**cfg), log_path=log + ".warm")
 w0 = time.perf_counter()
 simulate(SimConfig(**cfg))
 w1 = time.perf_counter()
@@ -76,7 +82,7 @@ print(json.dumps([w1 - w0, w2 - w1 if log else None]))
 
 def checkout(rev: str, into: Path) -> Path:
     """The tree of `rev` (this repository's) extracted under `into`."""
-    repo = Path(__file__).resolve().parent.parent
+    repo = HERE.parent
     tar = subprocess.run(
         [
             "git",
@@ -94,8 +100,7 @@ def checkout(rev: str, into: Path) -> Path:
     )
     if tar.returncode != 0:
         sys.exit(f"sim_speed: cannot read revision {rev!r}: {tar.stderr.decode().strip()}")
-    dest = into / f"rev-{rev}"
-    dest.mkdir()
+    dest = Path(tempfile.mkdtemp(prefix="rev-", dir=into))  # a rev may hold a slash
     tar_path = into / "rev.tar"
     tar_path.write_bytes(tar.stdout)
     with tarfile.open(tar_path) as tf:
@@ -118,12 +123,6 @@ def time_revision(tree: Path, log: Path | None) -> tuple[float, float | None]:
         sys.exit(f"sim_speed: the other revision failed: {out.stderr.strip()[-2000:]}")
     a, b = json.loads(out.stdout.strip().splitlines()[-1])
     return a, b
-
-
-def whole_call(log: Path | None) -> float:
-    w0 = time.perf_counter()
-    simulate(SimConfig(**CFG), log_path=log)
-    return time.perf_counter() - w0
 
 
 def main() -> None:
@@ -160,16 +159,19 @@ def main() -> None:
         if tree is not None:
             log = Path(tmp.name) / f"other{i}.mcap" if args.logged else None
             a, b = time_revision(tree, log)
+            # this revision measured the same way: a child process of its own
+            mine = Path(tmp.name) / f"ours{i}.mcap" if args.logged else None
+            c, d = time_revision(HERE.parent, mine)
             theirs["no-log"].append(a)
-            ours["no-log"].append(whole_call(None))
-            if b is not None:
+            ours["no-log"].append(c)
+            if b is not None and d is not None:
                 theirs["logged"].append(b)
-                ours["logged"].append(whole_call(Path(tmp.name) / f"ours{i}.mcap"))
+                ours["logged"].append(d)
             print(
-                f"  whole calls: this {ours['no-log'][-1]:.3f} s, {args.against} {a:.3f} s"
+                f"  whole calls: this {c:.3f} s, {args.against} {a:.3f} s"
                 + (
-                    f"; logged this {ours['logged'][-1]:.3f} s, {args.against} {b:.3f} s"
-                    if b is not None
+                    f"; logged this {d:.3f} s, {args.against} {b:.3f} s"
+                    if b is not None and d is not None
                     else ""
                 ),
                 flush=True,

@@ -232,7 +232,7 @@ class MasterService(ServiceBase):
         servo = self.servo = Servo(
             "master", self._layout(), cfg, self.boot, self.make_device, self._on_rows
         )
-        self.loop = LoopView(cfg.master.rate_hz)  # type: ignore[assignment]
+        view = self.loop = LoopView(cfg.master.rate_hz)  # type: ignore[assignment]
         self.inbox.listeners.append(servo.offer)
         try:
             servo.wait_ready()
@@ -276,7 +276,7 @@ class MasterService(ServiceBase):
                     )
                     servo.go()
                     try:
-                        servo.wait(stop)
+                        servo.wait(stop, idle=view.sample_steal)
                     finally:
                         self._done.set()
                         pairer.join(timeout=2.0)

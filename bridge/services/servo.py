@@ -68,6 +68,7 @@ from typing import Any
 
 from bridge.services.steal import StealMeter
 from bridge.wire.clock import SHIFT_NS
+from bridge.wire.messages import thread_packer
 from devices.interfaces import DeviceError
 
 log = logging.getLogger("ammt.servo")
@@ -344,7 +345,7 @@ def leave_realtime() -> None:
     of milliseconds) must not hold the other servo off its CPU (measured: the slave's loop
     19-33 ms late when the master's servo ended at FIFO 80)."""
     try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass  # not granted in the first place, or not Linux: nothing to leave
@@ -531,13 +532,17 @@ class Servo:
             self.error = self._failure("while running")
         self._ended.set()
 
-    def wait(self, stop: threading.Event) -> None:
+    def wait(self, stop: threading.Event, idle: Callable[[], None] | None = None) -> None:
         """Until the servo ends (its own end: duration, task done, network silence) or
-        `stop` is set (then it is told to stop). Rows are all handled on return."""
+        `stop` is set (then it is told to stop). Rows are all handled on return. `idle`,
+        when given, is called every 50 ms meanwhile (on this thread, off the rows' and the
+        messages' paths: `LoopView.sample_steal`)."""
         while not self._ended.wait(0.05):
             if stop.is_set():
                 self.stop()
                 break
+            if idle is not None:
+                idle()
         self._ended.wait(10.0)
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -581,9 +586,10 @@ class LoopView:
         self._t_end: int | None = None
         self._lock = threading.Lock()
         self.steal = StealMeter()
-        """The hypervisor's steal time, sampled as rows come in (`bridge.services.steal`):
-        the summary says how much of it fell in the worst second. The first sample is
-        taken now, before the loop's first tick, so that its first second is bracketed."""
+        """The hypervisor's steal time (`bridge.services.steal`), sampled by
+        `sample_steal` while the servo runs: the summary says how much of it fell in the
+        run and in its worst second. The first sample is taken now, before the loop's
+        first tick, so that its first second is bracketed."""
         self.steal.sample(time.monotonic_ns() + SHIFT_NS)
 
     def add(self, t_ns: list[int], lateness_ns: list[int], overruns: list[int]) -> None:
@@ -599,6 +605,12 @@ class LoopView:
             if overruns:
                 self.overruns = overruns[-1]
             self.run_stats.add(t_ns, lateness_ns, overruns)
+
+    def sample_steal(self) -> None:
+        """Read the steal time if `SAMPLE_EVERY_NS` passed since the last reading (the
+        network process's main thread calls this while it waits for the servo: a slow
+        /proc/stat, milliseconds on a host with many CPUs, delays no message)."""
+        with self._lock:
             self.steal.sample(time.monotonic_ns() + SHIFT_NS)
 
     def stats(self, window: int | None = 5000) -> dict[str, Any]:
@@ -634,15 +646,16 @@ class LoopView:
                 d["steal_ms"] = round(sum(v), 3)
                 d["steal_ms_by_cpu"] = list(v)
 
-        put(out.get("run"), self.steal.whole())
+        t0, t_last = self.run_stats.t0_ns, self.t_last_ns
+        if t0 is None or t_last is None:
+            return
+        end = t_last + self.period_ns
+        put(out.get("run"), self.steal.between(t0, end))
         w = out.get("worst_second")
-        t0 = self.run_stats.t0_ns
-        if w is not None and t0 is not None:
+        if w is not None:
             start = t0 + int(w["t_s"]) * WINDOW_NS
-            stop = start + WINDOW_NS
-            if self.t_last_ns is not None:  # the run's last second may end before 1 s
-                stop = min(stop, self.t_last_ns + self.period_ns)
-            put(w, self.steal.between(start, stop))
+            # the run's last second may end before a whole second
+            put(w, self.steal.between(start, min(start + WINDOW_NS, end)))
 
     def end(self) -> None:
         """After the run: the rate is over the ticks' span (one period after the last),
@@ -803,6 +816,7 @@ class _ServoRole:
         servo runs on holds that servo off it for as long as it takes (one demo before this
         order had the slave's loop 8.7 ms late as the master's servo started; none of four
         after)."""
+        thread_packer()  # this thread's wire encoder made now, not in the first tick
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -915,11 +929,15 @@ class MasterServo(_ServoRole):
                     try:
                         reason = self._loop(device)
                     finally:
-                        device.set_force((0.0, 0.0, 0.0))
-                        device.enable_force(False)
-                        leave_realtime()
-                        gc.enable()
-                        log_directly(f"{self.spec.role}-servo")
+                        try:
+                            device.set_force((0.0, 0.0, 0.0))
+                        finally:  # forces off even when the device refused the zero
+                            try:
+                                device.enable_force(False)
+                            finally:
+                                leave_realtime()
+                                gc.enable()
+                                log_directly(f"{self.spec.role}-servo")
                     self.extras["end"] = reason
                     log.info("servo stopped: %s; forces off", reason)
                 else:
@@ -1136,10 +1154,12 @@ class SlaveServo(_ServoRole):
                     try:
                         reason = self._loop(robot, sensor)
                     finally:
-                        robot.hold()
-                        leave_realtime()
-                        gc.enable()
-                        log_directly(f"{self.spec.role}-servo")
+                        try:
+                            robot.hold()
+                        finally:
+                            leave_realtime()
+                            gc.enable()
+                            log_directly(f"{self.spec.role}-servo")
                     self.extras["end"] = reason
                     log.info("servo stopped: %s; the robot holds", reason)
                 else:

@@ -202,7 +202,7 @@ class SlaveService(ServiceBase):
         servo = self.servo = Servo(
             "slave", slave_layout(), cfg, self.boot, self.make_devices, self._on_rows
         )
-        self.loop = LoopView(cfg.slave.rate_hz)  # type: ignore[assignment]
+        view = self.loop = LoopView(cfg.slave.rate_hz)  # type: ignore[assignment]
         self.inbox.listeners.append(servo.offer)
         self._tele_every = max(1, int(round(cfg.slave.rate_hz / cfg.slave.telemetry_hz)))
         self._tele_auth = self.auth("telemetry")
@@ -247,7 +247,7 @@ class SlaveService(ServiceBase):
                         servo.pid,
                         ep.pump.settings.as_dict(),
                     )
-                    servo.wait(stop)
+                    servo.wait(stop, idle=view.sample_steal)
                     if self._silent_since is not None:  # its line not logged yet
                         self._log_silent(cfg.watchdog.timeout_ms)
                         self._silent_since = None

@@ -19,8 +19,9 @@ from pathlib import Path
 
 PROC_STAT = Path("/proc/stat")
 SAMPLE_EVERY_NS = 200_000_000
-"""How often `sample` reads the file: a window's steal is taken between the samples that
-bracket it, so at most this much wider on each side."""
+"""`sample` reads the file at most this often; a window's steal is taken between the
+samples that bracket it, so about this much wider on each side (plus the caller's own
+period)."""
 MAX_SAMPLES = 100_000
 """5.5 hours at one sample per 200 ms; beyond it the oldest half is dropped."""
 

@@ -195,7 +195,15 @@ _PACKERS = threading.local()
 encode's time; a packer holds a buffer, so one is never shared between threads."""
 
 
-def _thread_packer() -> Callable[[object], bytes]:
+def thread_packer() -> Callable[[object], bytes]:
+    """This thread's packer, made now (a real-time loop makes it before its first tick)."""
+    pack = getattr(_PACKERS, "pack", None)
+    if pack is not None:
+        return pack  # type: ignore[no-any-return]
+    return _new_packer()
+
+
+def _new_packer() -> Callable[[object], bytes]:
     pack: Callable[[object], bytes] = msgpack.Packer(use_bin_type=True, autoreset=True).pack
     _PACKERS.pack = pack
     return pack
@@ -226,7 +234,7 @@ class _Wire:
         try:
             pack = _PACKERS.pack
         except AttributeError:
-            pack = _thread_packer()
+            pack = _new_packer()
         packed: bytes = pack((SCHEMA_VERSION, self.TAG, *type(self)._VALUES(self)))
         return packed
 

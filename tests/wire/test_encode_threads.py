@@ -20,6 +20,7 @@ def reference(m) -> bytes:
 
 def test_threads_encoding_at_once_each_get_their_own_messages_bytes():
     bad: list[tuple[int, int]] = []
+    packers: list[object] = []
 
     def work(k: int) -> None:
         for i in range(3000):
@@ -34,6 +35,7 @@ def test_threads_encoding_at_once_each_get_their_own_messages_bytes():
             )
             if m.to_wire() != reference(m) or MasterToSlave.from_wire(m.to_wire()) != m:
                 bad.append((k, i))
+        packers.append(wm.thread_packer())  # the one this thread's to_wire used
 
     threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
     for t in threads:
@@ -41,10 +43,13 @@ def test_threads_encoding_at_once_each_get_their_own_messages_bytes():
     for t in threads:
         t.join()
     assert bad == []
+    # one packer each: a packer holds a buffer, and msgpack does not promise a shared one
+    # stays whole under threads (today's build holds the GIL through a pack)
+    assert len({id(getattr(p, "__self__", p)) for p in packers}) == 4
 
 
 def test_a_failed_encode_leaves_nothing_behind_for_the_next():
-    pack = wm._thread_packer()  # this thread's packer, the one to_wire uses next
+    pack = wm.thread_packer()  # this thread's packer, the one to_wire uses next
     with pytest.raises(TypeError):
         pack([1, object()])
     s = _example()
