@@ -129,9 +129,12 @@ class PressingDevice(HapticDevice):
     """A handle pressed down at 20 mm/s (so the adaptive model's force grows) that writes
     `f <normal force>` per tick, `enable 0/1` and `close` to `record`."""
 
-    def __init__(self, record: str, fail_open: bool = False) -> None:
+    def __init__(self, record: str, fail_open: bool = False, fail_zero: bool = False) -> None:
         self.record = record
         self.fail_open = fail_open
+        self.fail_zero = fail_zero
+        """Refuse the zero force once a force was rendered (a device failing at the end)."""
+        self.pushed = False
         self.t0: int | None = None
         self.p = (0.0, 0.0, 0.0)
 
@@ -156,14 +159,17 @@ class PressingDevice(HapticDevice):
         return (0.0, 0.0, -0.02)
 
     def set_force(self, f) -> None:
+        if self.fail_zero and self.pushed and f[2] == 0.0:
+            raise DeviceError("the test's device refuses the zero force")
+        self.pushed = self.pushed or f[2] > 0.0
         self.fh.write(f"f {f[2]:.6f}\n")
 
     def enable_force(self, on: bool) -> None:
         self.fh.write(f"enable {int(on)}\n")
 
 
-def make_pressing(record: str, fail_open: bool = False) -> PressingDevice:
-    return PressingDevice(record, fail_open)
+def make_pressing(record: str, fail_open: bool = False, fail_zero: bool = False) -> PressingDevice:
+    return PressingDevice(record, fail_open, fail_zero)
 
 
 def config() -> MasterServiceConfig:
@@ -178,7 +184,7 @@ class Network:
     """The network side of a servo without Zenoh: starts it, then offers a pressing slave's
     messages every millisecond (a contact with a stiffness estimate)."""
 
-    def __init__(self, record: str, fail_open: bool = False) -> None:
+    def __init__(self, record: str, fail_open: bool = False, fail_zero: bool = False) -> None:
         import functools
 
         self.rows: list = []
@@ -187,7 +193,7 @@ class Network:
             sv.master_layout(),
             config(),
             1234,
-            functools.partial(make_pressing, record, fail_open),
+            functools.partial(make_pressing, record, fail_open, fail_zero),
             self.rows.extend,
         )
         self.stop = threading.Event()
@@ -375,6 +381,24 @@ def test_stop_turns_the_forces_off_and_reports_finished(tmp_path):
         net.servo.close()
     f, lines = forces(record)
     assert max(f) > 1.0 and f[-1] == 0.0 and lines[-2:] == ["enable 0", "close"]
+
+
+def test_a_device_that_refuses_the_zero_force_still_has_its_forces_turned_off(tmp_path):
+    """The end of the loop sets zero, then turns the forces off: a device that raises on
+    the first still gets the second (and the device is closed)."""
+    record = tmp_path / "device.txt"
+    net = Network(str(record), fail_zero=True)
+    try:
+        net.start()
+        t_end = time.monotonic() + 30
+        while net.f_m() < 1.0 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        net.servo.stop()
+    finally:
+        net.stop.set()
+        net.servo.close()
+    f, lines = forces(record)
+    assert max(f) > 1.0 and lines[-2:] == ["enable 0", "close"]
 
 
 @pytest.mark.slow
