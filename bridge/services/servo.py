@@ -650,6 +650,8 @@ class LoopView:
         if t0 is None or t_last is None:
             return
         end = t_last + self.period_ns
+        if self.steal.t_ns:  # while running (`ammt status`): up to the newest reading
+            end = min(end, self.steal.t_ns[-1])
         put(out.get("run"), self.steal.between(t0, end))
         w = out.get("worst_second")
         if w is not None:

@@ -71,6 +71,8 @@ def test_the_loop_summary_gives_the_worst_seconds_steal(tmp_path, monkeypatch):
             n += 1  # ten overruns, all in the second second
         overruns.append(n)
     view.add(ticks, [5_000] * len(ticks), overruns)
+    live = view.stats(None)  # `ammt status` while running: up to the newest reading
+    assert live["run"]["steal_ms"] == 50.0
     view.end()
     st = view.stats(None)
     assert st["worst_second"]["t_s"] == 1.0 and st["worst_second"]["overruns"] == 10
@@ -101,6 +103,8 @@ def test_a_worst_second_cut_short_by_the_runs_end_still_gets_its_steal(tmp_path,
     overruns = [5 if t >= t0 + 2 * S + S // 4 else 0 for t in ticks]  # late in the last 0.5 s
     p.write_text(stat_text([3, 0]))  # the host took 30 ms of CPU 0 in that half second
     view.add(ticks, [5_000] * len(ticks), overruns)  # the rows arrive after their ticks
+    # while running, the run's steal is reported up to the newest reading (2 s)
+    assert view.stats(None)["run"]["steal_ms"] == 0.0
     view.end()
     st = view.stats(None)
     assert st["worst_second"]["t_s"] == 2.0
