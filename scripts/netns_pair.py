@@ -74,9 +74,11 @@ the watchdog's ramp of the largest force (20 N over 50 ms). Measured per control
 DELAY_EARLY_TOL_MS = 1.0
 """How much earlier than the shim's delay a one-way delay's median may be (the clocks'
 alignment): earlier means the shim did not hold the messages."""
-DELAY_LATE_TOL_MS = 5.0
+DELAY_LATE_TOL_MS = 10.0
 """How much later: the receiver's and the shim's scheduling on a loaded 2-core machine (1.5
-ms measured with two such runs at once), well short of a missed or doubled delay."""
+ms measured with two such runs at once; 5.45 ms in a full test suite on two workers, 0.78
+ms in the same test alone), well short of a doubled delay (+50 ms); a missed one fails the
+early bound."""
 PROBE_TIMEOUT_S = 10.0
 
 
