@@ -610,8 +610,7 @@ class LoopView:
         """Read the steal time if `SAMPLE_EVERY_NS` passed since the last reading (the
         network process's main thread calls this while it waits for the servo: a slow
         /proc/stat, milliseconds on a host with many CPUs, delays no message)."""
-        with self._lock:
-            self.steal.sample(time.monotonic_ns() + SHIFT_NS)
+        self.steal.sample(time.monotonic_ns() + SHIFT_NS)  # no lock: a row's add never waits
 
     def stats(self, window: int | None = 5000) -> dict[str, Any]:
         import numpy as np
@@ -650,8 +649,9 @@ class LoopView:
         if t0 is None or t_last is None:
             return
         end = t_last + self.period_ns
-        if self.steal.t_ns:  # while running (`ammt status`): up to the newest reading
-            end = min(end, self.steal.t_ns[-1])
+        newest = self.steal.newest_ns()
+        if newest is not None:  # while running (`ammt status`): up to the newest reading
+            end = min(end, newest)
         put(out.get("run"), self.steal.between(t0, end))
         w = out.get("worst_second")
         if w is not None:
@@ -664,8 +664,7 @@ class LoopView:
         not up to when the summary is written."""
         if self.t_last_ns is not None:
             self._t_end = self.t_last_ns + self.period_ns
-        with self._lock:
-            self.steal.sample(time.monotonic_ns() + SHIFT_NS, force=True)
+        self.steal.sample(time.monotonic_ns() + SHIFT_NS, force=True)
 
 
 # ---------------------------------------------------------------- the servo process

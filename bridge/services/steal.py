@@ -48,38 +48,49 @@ def read_steal_ms(path: Path = PROC_STAT) -> tuple[float, ...] | None:
 
 class StealMeter:
     """Samples of the per-CPU steal time at most every `SAMPLE_EVERY_NS` of the caller's
-    clock (`sample(t_ns)`); `between(t0, t1)` is the steal of each CPU over a window."""
+    clock (`sample(t_ns)`); `between(t0, t1)` is the steal of each CPU over a window.
+
+    One thread samples, others may read at the same time without a lock: a sample is one
+    (time, values) tuple appended to a list (one atomic step), and trimming replaces the
+    list instead of cutting it in place, so a reader works on a whole list either way."""
 
     def __init__(self, path: Path = PROC_STAT, every_ns: int = SAMPLE_EVERY_NS) -> None:
         self.path = path
         self.every_ns = every_ns
-        self.t_ns: list[int] = []
-        self.steal_ms: list[tuple[float, ...]] = []
+        self.samples: list[tuple[int, tuple[float, ...]]] = []
         self.available = read_steal_ms(path) is not None
 
+    @property
+    def t_ns(self) -> list[int]:
+        """The samples' times."""
+        return [t for t, _ in self.samples]
+
+    def newest_ns(self) -> int | None:
+        samples = self.samples
+        return samples[-1][0] if samples else None
+
     def sample(self, t_ns: int, force: bool = False) -> None:
-        if not self.available or (not force and self.t_ns and t_ns - self.t_ns[-1] < self.every_ns):
+        samples = self.samples
+        if not self.available or (not force and samples and t_ns - samples[-1][0] < self.every_ns):
             return
         v = read_steal_ms(self.path)
-        if v is None or (self.steal_ms and len(v) != len(self.steal_ms[0])):
+        if v is None or (samples and len(v) != len(samples[0][1])):
             return  # unreadable now, or CPUs came or went: keep what was measured
-        if len(self.t_ns) >= MAX_SAMPLES:
-            del self.t_ns[: MAX_SAMPLES // 2], self.steal_ms[: MAX_SAMPLES // 2]
-        self.t_ns.append(t_ns)
-        self.steal_ms.append(v)
+        if len(samples) >= MAX_SAMPLES:
+            samples = self.samples = samples[MAX_SAMPLES // 2 :]
+        samples.append((t_ns, v))
 
     def between(self, t0_ns: int, t1_ns: int) -> tuple[float, ...] | None:
         """Per-CPU steal (ms) from the last sample at or before t0 to the first at or after
         t1; None when no two samples bracket the window."""
-        i = bisect_right(self.t_ns, t0_ns) - 1
-        j = bisect_left(self.t_ns, t1_ns)
-        if i < 0 or j >= len(self.t_ns) or j <= i:
+        samples = self.samples
+        i = bisect_right(samples, t0_ns, key=_time) - 1
+        j = bisect_left(samples, t1_ns, key=_time)
+        if i < 0 or j >= len(samples) or j <= i:
             return None
-        a, b = self.steal_ms[i], self.steal_ms[j]
+        a, b = samples[i][1], samples[j][1]
         return tuple(round(y - x, 3) for x, y in zip(a, b, strict=True))
 
-    def whole(self) -> tuple[float, ...] | None:
-        """Per-CPU steal (ms) from the first sample to the last."""
-        if len(self.t_ns) < 2:
-            return None
-        return self.between(self.t_ns[0], self.t_ns[-1])
+
+def _time(sample: tuple[int, tuple[float, ...]]) -> int:
+    return sample[0]

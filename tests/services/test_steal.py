@@ -33,7 +33,7 @@ def test_no_steal_column_or_no_file_is_not_measured(tmp_path):
     m = StealMeter(tmp_path / "missing")
     m.sample(0)
     m.sample(S, force=True)
-    assert not m.available and m.whole() is None and m.between(0, S) is None
+    assert not m.available and m.samples == [] and m.between(0, S) is None
 
 
 def test_a_window_is_taken_between_the_samples_that_bracket_it(tmp_path, monkeypatch):
@@ -48,7 +48,7 @@ def test_a_window_is_taken_between_the_samples_that_bracket_it(tmp_path, monkeyp
     assert m.t_ns == [0, 1000 * 10**6, 1200 * 10**6, 2000 * 10**6]
     assert m.between(1000 * 10**6, 1200 * 10**6) == (0.0, 40.0)
     assert m.between(1100 * 10**6, 1900 * 10**6) == (20.0, 40.0)  # widened to 1.0-2.0 s
-    assert m.whole() == (20.0, 50.0)
+    assert m.between(0, 2000 * 10**6) == (20.0, 50.0)  # first to last
     assert m.between(1500 * 10**6, 2500 * 10**6) is None  # no sample after 2.5 s
 
 
