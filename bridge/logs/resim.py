@@ -22,12 +22,12 @@ from bridge.control.station import MasterStation, MasterTick, SlaveStation, Slav
 from bridge.logs.reader import iter_ticks, read_log
 from bridge.logs.session import WIRE_TOPICS
 from bridge.wire.messages import (
-    OLDEST_LOG_VERSION,
     SCHEMA_VERSION,
     MasterToSlave,
     SlaveToMaster,
     Vec3,
     WireMessage,
+    recorded_version,
 )
 
 MASTER_OUTPUTS = ("f_m", "f_md", "jump", "mode", "k_md", "x_ref", "E_m")
@@ -98,11 +98,11 @@ def _version(data: bytes) -> int:
     """The schema version a recorded wire message was written in (this one's if unreadable:
     the byte comparison then reports the difference)."""
     try:
-        v = msgpack.unpackb(data)[0]
+        values = msgpack.unpackb(data)
     except Exception:  # msgpack raises several unrelated types
         return SCHEMA_VERSION
-    ok = type(v) is int and OLDEST_LOG_VERSION <= v <= SCHEMA_VERSION
-    return v if ok else SCHEMA_VERSION
+    v = recorded_version(values)
+    return SCHEMA_VERSION if v is None else v
 
 
 def resim(path: str | Path) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from bridge.logs.columns import (
 from bridge.logs.reader import NotMcapError, read_log, scan_log
 from bridge.logs.session import TICKS, WIRE_TOPICS, clock_schema, tick_schema
 from bridge.logs.writer import ChannelSpec, Recorder
-from bridge.wire.messages import SCHEMA_VERSION
+from bridge.wire.messages import SCHEMA_VERSION, recorded_version
 
 
 def _progress_bar(path: str | Path, desc: str, enabled: bool = True):
@@ -243,7 +243,7 @@ def export_foxglove(path: str | Path, out: str | Path) -> dict:
         if m.topic in WIRE_TOPICS:
             cls = WIRE_TOPICS[m.topic]
             values = msgpack.unpackb(m.data)
-            version = values[0] if type(values[0]) is int else SCHEMA_VERSION
+            version = recorded_version(values) or SCHEMA_VERSION
             fields = [("schema_version", "int"), ("tag", "int")] + [
                 (n, k)
                 for n, k, _, _ in cls.spec_of(version)  # an older log: its fields

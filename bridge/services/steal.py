@@ -60,11 +60,6 @@ class StealMeter:
         self.samples: list[tuple[int, tuple[float, ...]]] = []
         self.available = read_steal_ms(path) is not None
 
-    @property
-    def t_ns(self) -> list[int]:
-        """The samples' times."""
-        return [t for t, _ in self.samples]
-
     def newest_ns(self) -> int | None:
         samples = self.samples
         return samples[-1][0] if samples else None

@@ -365,9 +365,7 @@ class JndConfig:
     fmu_rate_N_per_s: float = FMU_RATE_N_PER_S
 
     def __post_init__(self) -> None:
-        r = self.fmu_rate_N_per_s
-        if not (math.isfinite(r) and 0.0 < r <= 1e6):
-            raise ValueError(f"fmu_rate_N_per_s = {r!r}: must be in (0, 1e6] N/s")
+        ControlParams(fmu_rate_N_per_s=self.fmu_rate_N_per_s)  # its range, checked there
         if self.subjects < 1:
             raise ValueError(f"subjects = {self.subjects}: must be at least 1")
         if not self.delays_ms:

@@ -197,10 +197,11 @@ encode's time; a packer holds a buffer, so one is never shared between threads."
 
 def thread_packer() -> Callable[[object], bytes]:
     """This thread's packer, made now (a real-time loop makes it before its first tick)."""
-    pack = getattr(_PACKERS, "pack", None)
-    if pack is not None:
-        return pack  # type: ignore[no-any-return]
-    return _new_packer()
+    try:
+        pack: Callable[[object], bytes] = _PACKERS.pack
+    except AttributeError:
+        pack = _new_packer()
+    return pack
 
 
 def _new_packer() -> Callable[[object], bytes]:
@@ -231,7 +232,7 @@ class _Wire:
             cls._VALUES = operator.attrgetter(*(f[0] for f in spec))
 
     def to_wire(self) -> bytes:
-        try:
+        try:  # thread_packer() inlined: this is every message's encode
             pack = _PACKERS.pack
         except AttributeError:
             pack = _new_packer()
@@ -264,11 +265,12 @@ class _Wire:
         obj = _unpack(data)
         if type(obj) is not list or not obj:
             raise WireError("shape", f"expected an array for {cls.__name__}")
-        v = obj[0]
-        if type(v) is not int or not OLDEST_LOG_VERSION <= v <= SCHEMA_VERSION:
+        v = recorded_version(obj)
+        if v is None:
             raise WireError(
                 "version",
-                f"schema version {v!r}; logs of {OLDEST_LOG_VERSION} to {SCHEMA_VERSION} are read",
+                f"schema version {obj[0]!r}; logs of {OLDEST_LOG_VERSION} to {SCHEMA_VERSION}"
+                " are read",
             )
         return cls._from_array(obj, v)
 
@@ -300,6 +302,15 @@ class _Wire:
                 return cls(*values)
         fields = zip(spec, obj[2:], strict=True)
         return cls(**{n: _check(n, k, lo, hi, v) for (n, k, lo, hi), v in fields})
+
+
+def recorded_version(values: object) -> int | None:
+    """The schema version of a decoded recorded message (its first element) if ammt reads
+    logs of it (`OLDEST_LOG_VERSION` to `SCHEMA_VERSION`), else None."""
+    if not isinstance(values, list) or not values:
+        return None
+    v = values[0]
+    return v if type(v) is int and OLDEST_LOG_VERSION <= v <= SCHEMA_VERSION else None
 
 
 def _unpack(data: bytes) -> Any:

@@ -109,7 +109,7 @@ def add_jnd_parser(esub: argparse._SubParsersAction) -> None:
     j.add_argument(
         "--fmu-rate",
         dest="fmu_rate",
-        type=finite_float(0.0, 1e6, lo_open=True, of="N/s"),
+        type=finite_float(of="N/s"),  # the range: ControlParams's, through JndConfig
         metavar="N_PER_S",
         help="mmt-fmu's force-update rate: how fast its rendered force follows a model "
         "update, N/s (default 10, the [control] fmu_rate_N_per_s of `ammt sim`)",
