@@ -218,15 +218,20 @@ class Network:
         v = self.servo.status()
         return 0.0 if v is None else v[1]
 
+    def start_pressing(self, f_min: float = 1.0, timeout_s: float = 30.0) -> None:
+        """`start`, then wait until the servo renders more than `f_min` (at most
+        `timeout_s`; the caller's assertions say whether it got there)."""
+        self.start()
+        t_end = time.monotonic() + timeout_s
+        while self.f_m() < f_min and time.monotonic() < t_end:
+            time.sleep(0.01)
+
 
 def run_network(record: str) -> None:
     """A network process for the kill and stall tests (run as a subprocess): prints the
     servo's pid once it renders more than 1 N, then feeds until killed."""
     net = Network(record)
-    net.start()
-    t_end = time.monotonic() + 30
-    while net.f_m() < 1.0 and time.monotonic() < t_end:
-        time.sleep(0.01)
+    net.start_pressing()
     print(f"pressing {net.servo.pid} {net.f_m():.3f}", flush=True)
     while True:
         time.sleep(1.0)
@@ -361,10 +366,7 @@ def test_stop_turns_the_forces_off_and_reports_finished(tmp_path):
     record = tmp_path / "device.txt"
     net = Network(str(record))
     try:
-        net.start()
-        t_end = time.monotonic() + 30
-        while net.f_m() < 1.0 and time.monotonic() < t_end:
-            time.sleep(0.01)
+        net.start_pressing()
         net.servo.stop()
         assert net.servo.state() == sv.FINISHED
         assert net.servo.error is None
@@ -389,10 +391,7 @@ def test_a_device_that_refuses_the_zero_force_still_has_its_forces_turned_off(tm
     record = tmp_path / "device.txt"
     net = Network(str(record), fail_zero=True)
     try:
-        net.start()
-        t_end = time.monotonic() + 30
-        while net.f_m() < 1.0 and time.monotonic() < t_end:
-            time.sleep(0.01)
+        net.start_pressing()
         net.servo.stop()
     finally:
         net.stop.set()

@@ -45,7 +45,7 @@ def test_a_window_is_taken_between_the_samples_that_bracket_it(tmp_path, monkeyp
         p.write_text(stat_text(ticks))
         m.sample(t_ms * 1_000_000)
     m.sample(2100 * 1_000_000)  # sooner than every_ns after the last: not read
-    assert m.t_ns == [0, 1000 * 10**6, 1200 * 10**6, 2000 * 10**6]
+    assert [t for t, _ in m.samples] == [0, 1000 * 10**6, 1200 * 10**6, 2000 * 10**6]
     assert m.between(1000 * 10**6, 1200 * 10**6) == (0.0, 40.0)
     assert m.between(1100 * 10**6, 1900 * 10**6) == (20.0, 40.0)  # widened to 1.0-2.0 s
     assert m.between(0, 2000 * 10**6) == (20.0, 50.0)  # first to last
