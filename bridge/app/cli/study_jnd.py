@@ -9,6 +9,7 @@ import sys
 from bridge.app.cli.common import (
     add_jobs_arg,
     add_output_dir_arg,
+    check_flags,
     delays_flag,
     finite_float,
     integer,
@@ -28,28 +29,32 @@ def cmd_jnd(args: argparse.Namespace) -> int:
     from bridge.study.staircase import StaircaseSettings
     from bridge.wire.units import N_PER_MM2
 
-    try:
-        staircase = StaircaseSettings(
-            first_difference=args.first_difference * N_PER_MM2
-            if args.first_difference is not None
-            else StaircaseSettings().first_difference
-        )
-        cfg = JndConfig(
-            subjects=args.subjects,
-            seed=args.seed,
-            delays_ms=delays,
-            schemes=schemes,
-            slave=args.slave,
-            presses=args.presses,
-            sweeps=args.sweeps,
-            series=args.series,
-            plots=not args.no_plot,
-            jobs=args.jobs,
-            staircase=staircase,
-            **({} if args.fmu_rate is None else {"fmu_rate_N_per_s": args.fmu_rate}),
-        )
-    except ValueError as e:
-        raise ConfigError(f"ammt experiment jnd: {e}") from None
+    def load(ns: argparse.Namespace) -> JndConfig:
+        try:
+            staircase = StaircaseSettings(
+                first_difference=ns.first_difference * N_PER_MM2
+                if ns.first_difference is not None
+                else StaircaseSettings().first_difference
+            )
+            return JndConfig(
+                subjects=ns.subjects,
+                seed=ns.seed,
+                delays_ms=delays,
+                schemes=schemes,
+                slave=ns.slave,
+                presses=ns.presses,
+                sweeps=ns.sweeps,
+                series=ns.series,
+                plots=not ns.no_plot,
+                jobs=ns.jobs,
+                staircase=staircase,
+                **({} if ns.fmu_rate is None else {"fmu_rate_N_per_s": ns.fmu_rate}),
+            )
+        except ValueError as e:
+            raise ConfigError(f"ammt experiment jnd: {e}", detail=str(e)) from None
+
+    # --fmu-rate's range is ControlParams's: the error names the flag that broke it
+    cfg = check_flags(load, args, {"fmu_rate": "--fmu-rate"})
     with output_dir("jnd", args.out) as out:
         run_experiment(cfg, out)
     print((out / "results.md").read_text())
