@@ -8,7 +8,9 @@ the energy meter of eq. (30) (master), the hold-on-silence policy (slave) and th
 schedule, and returns a typed tick record (`MasterTick`, `SlaveTick`): the controller's
 inputs and outputs of the period, enough to re-run it. The MCAP schema of a tick channel is
 generated from these dataclasses (`bridge.logs.session.tick_schema`), so a field is added
-here and nowhere else.
+here and nowhere else. `record(make, ...)` assembles a record's values once, for `tick`
+(make = the record type) and for a caller that logs them without an object (make = a log's
+row sink: the simulator).
 
 The shell (simulator, service) decides the period's inputs: the device state, the newest
 message, the watchdog's scale or verdict, and what the operator reports; it applies the
@@ -21,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
+from typing import TypeVar
 
 from bridge.control.master import MasterController
 from bridge.control.metrics import EnergyMeter
@@ -28,6 +31,8 @@ from bridge.control.params import ControlParams
 from bridge.control.slave import SlaveController
 from bridge.control.tasks import NO_PHASE
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
+
+R = TypeVar("R")
 
 
 class _Record:
@@ -164,10 +169,29 @@ class MasterStation:
     ) -> MasterTick:
         """One period (`step`) and its record."""
         e_m = self.step(t_ns, p_m, v_m, msg, scale, arrival_ns)
+        return self.record(MasterTick, t_ns, p_m, v_m, msg, e_m, scale, phase, window)
+
+    def record(
+        self,
+        make: Callable[..., R],
+        t_ns: int,
+        p_m: Vec3,
+        v_m: Vec3,
+        msg: SlaveToMaster | None,
+        e_m: float,
+        scale: float = 1.0,
+        phase: int = NO_PHASE,
+        window: bool = False,
+    ) -> R:
+        """The record of the period `step` just ran (its inputs, and `e_m` it returned),
+        as `make` of the `MasterTick` fields in order: `MasterTick` itself (`tick`), or a
+        log's row sink that packs them without an object
+        (`bridge.logs.session.SessionLog.row_sink`, the simulator). Call it before the
+        next `step`: it reads the controller's outputs."""
         c = self.ctrl
         model = c.model
         jump = c.jump
-        return MasterTick(
+        return make(
             t_ns,
             p_m,
             v_m,
@@ -257,8 +281,24 @@ class SlaveStation:
     ) -> SlaveTick:
         """One period (`step`) and its record."""
         x_sd = self.step(t_ns, p_s, f_e, msg, master_silent, arrival_ns)
+        return self.record(SlaveTick, t_ns, p_s, f_e, msg, x_sd, master_silent, f_e_true)
+
+    def record(
+        self,
+        make: Callable[..., R],
+        t_ns: int,
+        p_s: Vec3,
+        f_e: float,
+        msg: MasterToSlave | None,
+        x_sd: Vec3,
+        master_silent: bool = False,
+        f_e_true: float = math.nan,
+    ) -> R:
+        """The record of the period `step` just ran (its inputs, and the `x_sd` it
+        returned), as `make` of the `SlaveTick` fields in order; as
+        `MasterStation.record`."""
         c = self.ctrl
-        return SlaveTick(
+        return make(
             t_ns,
             p_s,
             f_e,

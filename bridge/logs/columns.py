@@ -69,29 +69,28 @@ def _row_dtype(fields: tuple[tuple[str, str], ...]) -> np.dtype:
     )
 
 
-def row_packer(fields: Fields) -> Callable[[Any], bytes]:
-    """A function record -> its row's bytes (`row_struct`), generated from the fields: one
-    `struct.pack` call with every attribute spelled out (~0.5 us a record, about a fifth
-    of gathering tuples and transposing them later)."""
+def pack_source(fields: Fields, value: Callable[[str], str]) -> tuple[str, str]:
+    """Source that packs one row (`row_struct`) with `_pack`, each field's value spelled
+    `value(name)`: (statements binding the vec3 values, indented four spaces; the call).
+    A log's tick batches generate their row adders from it
+    (`bridge.logs.session.SessionLog.row_sink`), so a record and its values pack alike:
+    one `struct.pack` call with every value spelled out (~0.5 us a row; packing columns
+    with `array` after a `zip` of the rows takes about twice as long)."""
     pre, args = [], []
     for name, kind in fields:
-        if not name.isidentifier():
-            raise ValueError(f"field name {name!r} is not an identifier")
+        if not name.isidentifier() or name.startswith("_"):
+            raise ValueError(f"field name {name!r} is not a public identifier")
         if kind == "vec3":
-            pre.append(f"    {name} = r.{name}\n")
+            if value(name) != name:
+                pre.append(f"    {name} = {value(name)}\n")
             args += [f"{name}[0]", f"{name}[1]", f"{name}[2]"]
         else:
-            args.append(f"r.{name}")
-    body = "".join(pre) + f"    return _pack({', '.join(args)})\n"
-    src = "def pack_row(r, _pack=_pack):\n" + body
-    ns: dict[str, Any] = {"_pack": row_struct(fields).pack}
-    exec(src, ns)  # noqa: S102  (the source is built from dataclass field names only)
-    packer: Callable[[Any], bytes] = ns["pack_row"]
-    return packer
+            args.append(value(name))
+    return "".join(pre), f"_pack({', '.join(args)})"
 
 
 def encode_packed(fields: Fields, packed_rows: Sequence[bytes]) -> bytes:
-    """One batch message from rows packed by `row_packer` / `row_struct`: the rows are
+    """One batch message from rows packed by `row_struct` (`pack_source`): the rows are
     transposed into columns by numpy (one strided copy per field)."""
     a = np.frombuffer(b"".join(packed_rows), dtype=row_dtype(fields))
     cols = {name: a[name].tobytes() for name, _ in fields}

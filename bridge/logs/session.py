@@ -22,7 +22,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import typing
+from collections.abc import Callable
 from functools import partial
+from typing import Any
 
 from bridge.control.station import TICK_RECORDS, MasterTick, SlaveTick
 from bridge.logs.columns import (
@@ -31,7 +33,8 @@ from bridge.logs.columns import (
     LAYOUT_VERSION,
     encode_packed,
     fields_spec,
-    row_packer,
+    pack_source,
+    row_struct,
 )
 from bridge.logs.writer import ChannelSpec, Recorder, _array_schema, wire_schema
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster, Vec3, WireMessage
@@ -116,18 +119,49 @@ def tick_channel_metadata(topic: str) -> dict[str, str]:
     }
 
 
-class _TickBatch:
-    __slots__ = ("ch", "fields", "pack", "rows", "t0", "first")
+_ADDER = """\
+def {name}({params}, *, _b=_b, _pack=_pack, _emit=_emit, _span=_span, _most=_most):
+{pre}    _rows = _b.rows
+    _rows.append({call})
+    if len(_rows) == 1:
+        _b.t0 = {t_ns}
+    elif {t_ns} - _b.t0 >= _span or len(_rows) >= _most:
+        _emit(_b)
+"""
+"""A tick batch's row adder: the row packed (`bridge.logs.columns.pack_source`), and the
+batch written once it spans `TICK_BATCH_S` of log time or holds `TICK_BATCH_ROWS` rows."""
 
-    def __init__(self, ch: int, topic: str) -> None:
+
+class _TickBatch:
+    __slots__ = ("ch", "fields", "rows", "t0", "first", "add_record", "add_row")
+
+    def __init__(self, ch: int, topic: str, emit: Callable[[_TickBatch], None]) -> None:
         self.ch = ch
         self.fields = TICKS[topic]
-        self.pack = row_packer(self.fields)
         self.rows: list[bytes] = []
-        """The open batch's rows, packed (`bridge.logs.columns.row_packer`)."""
+        """The open batch's rows, packed (`bridge.logs.columns.row_struct`)."""
         self.t0 = 0
         self.first = 0
         """Index of the open batch's first row in the channel."""
+        ns: dict[str, Any] = {
+            "_b": self,
+            "_pack": row_struct(self.fields).pack,
+            "_emit": emit,
+            "_span": int(TICK_BATCH_S * 1e9),
+            "_most": TICK_BATCH_ROWS,
+        }
+        names = [n for n, _ in self.fields]
+        for name, params, value in (
+            ("add_record", "r", lambda n: f"r.{n}"),
+            ("add_row", ", ".join(names), lambda n: n),
+        ):
+            pre, call = pack_source(self.fields, value)
+            src = _ADDER.format(name=name, params=params, pre=pre, call=call, t_ns=value("t_ns"))
+            exec(src, ns)  # noqa: S102  (the source is built from dataclass field names only)
+        self.add_record: Callable[[Any], None] = ns["add_record"]
+        """Adds a record object (its fields read by name)."""
+        self.add_row: Callable[..., None] = ns["add_row"]
+        """Adds a row from its fields' values, passed in record order."""
 
 
 def clock_schema() -> tuple[str, bytes]:
@@ -221,7 +255,6 @@ class SessionLog:
         self._tx: dict[str, int] = {}
         self._rx: dict[str, int] = {}
         """The handles of this role's own tx and rx channels by topic (the hot path)."""
-        self._span_ns = int(TICK_BATCH_S * 1e9)
         rec.before_close(self.flush)
 
     def wire_channel(self, topic: str, direction: str, role: str | None = None) -> int:
@@ -320,19 +353,24 @@ class SessionLog:
         b = self._batches.get(topic)
         if b is None:
             b = self._open_batch(topic)
-        rows = b.rows
-        rows.append(b.pack(record))
-        if len(rows) == 1:
-            b.t0 = record.t_ns
-        elif record.t_ns - b.t0 >= self._span_ns or len(rows) >= TICK_BATCH_ROWS:
-            self._emit(b)
+        b.add_record(record)
+
+    def row_sink(self, topic: str) -> Callable[..., None]:
+        """`tick` without the record object: a function taking the record's field values
+        positionally, in its dataclass's order, exactly as the record type itself does
+        (`MasterStation.record(make=...)` calls either). The simulator's logged run uses
+        it: one call a period, no object made and read back."""
+        b = self._batches.get(topic)
+        if b is None:
+            b = self._open_batch(topic)
+        return b.add_row
 
     def _open_batch(self, topic: str) -> _TickBatch:
         name, schema = tick_batch_schema(topic)
         ch = self.rec.channel(
             ChannelSpec(topic, name, schema, metadata=tick_channel_metadata(topic))
         )
-        b = self._batches[topic] = _TickBatch(ch, topic)
+        b = self._batches[topic] = _TickBatch(ch, topic, self._emit)
         return b
 
     def _emit(self, b: _TickBatch) -> None:

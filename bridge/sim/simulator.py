@@ -332,6 +332,8 @@ def simulate(
     rec = log_m = log_s = None
     if log_path is not None:
         rec, log_m, log_s = _open_log(log_path, cfg, params, dt_m, dt_s, m2s_every)
+        # the tick records go straight into the logs' batches, no object a period
+        row_m, row_s = log_m.row_sink("/master/tick"), log_s.row_sink("/slave/tick")
 
     world.advance(0)
     for d in (station, robot, sensor):
@@ -359,11 +361,7 @@ def simulate(
             msg_s = newest(due_s) if due_s else None
             f_e_true = x_of(world.sensor.true)
             p_s, f_n = bot.p, x_of(sensor.read())
-            if log_s is not None:
-                stk = slave_st.tick(t_slave, p_s, f_n, msg_s, f_e_true=f_e_true)
-                x_sd = stk.x_sd
-            else:
-                x_sd = slave_st.step(t_slave, p_s, f_n, msg_s)
+            x_sd = slave_st.step(t_slave, p_s, f_n, msg_s)
             robot.command(x_sd)
             out_s = slave_st.sent
             if out_s is not None:
@@ -374,7 +372,7 @@ def simulate(
                     log_s.rx_msg("/m2s/state", t_slave, m_s)
                 if out_s is not None:
                     log_s.tx_msg("/s2m/state", t_slave, out_s)
-                log_s.tick("/slave/tick", stk)
+                slave_st.record(row_s, t_slave, p_s, f_n, msg_s, x_sd, f_e_true=f_e_true)
             t_slave += dt_s_ns
             continue
         if t_master >= next_report_ns:
@@ -391,13 +389,7 @@ def simulate(
         else:
             due, msg = _NONE_DUE, None
         p_m, v_m = dev.p, dev.v
-        if log_m is not None:
-            mtk = master_st.tick(
-                t_master, p_m, v_m, msg, phase=int(operator.phase), window=operator.in_task_window
-            )
-            e_m = mtk.E_m
-        else:
-            e_m = master_step(t_master, p_m, v_m, msg)
+        e_m = master_step(t_master, p_m, v_m, msg)
         set_force(master_st.force)
         if log_m is not None:
             for m in due:
@@ -408,7 +400,16 @@ def simulate(
             if log_m is not None:
                 log_m.tx_msg("/m2s/state", t_master, out)
         if log_m is not None:
-            log_m.tick("/master/tick", mtk)
+            master_st.record(
+                row_m,
+                t_master,
+                p_m,
+                v_m,
+                msg,
+                e_m,
+                phase=int(operator.phase),
+                window=operator.in_task_window,
+            )
         if i_m % rec_every == 0:
             p_s = bot.p
             model = master.model

@@ -52,6 +52,11 @@ def test_master_step_is_tick_without_the_record():
         e = a.step(i * 1_000_000, p, (0.0, 0.0, -0.1), None)
         tk = b.tick(i * 1_000_000, p, (0.0, 0.0, -0.1), None)
         assert e == tk.E_m and a.force == b.force
+        # step + record is tick: the simulator's logged run records this way
+        rec = a.record(MasterTick, i * 1_000_000, p, (0.0, 0.0, -0.1), None, e)
+        assert repr(rec) == repr(tk)
+        values = a.record(lambda *v: v, i * 1_000_000, p, (0.0, 0.0, -0.1), None, e)
+        assert repr(values) == repr(rec.row())  # positionally, in the record's field order
 
 
 def test_scale_reaches_the_device_force_and_the_energy():
@@ -109,6 +114,8 @@ def test_slave_step_is_tick_without_the_record(scheme):
         x_sd = a.step(t, p_s, f_e, taken, master_silent=silent)
         tk = b.tick(t, p_s, f_e, taken, master_silent=silent)
         assert x_sd == tk.x_sd and a.holding == b.holding == silent
+        rec = a.record(SlaveTick, t, p_s, f_e, taken, x_sd, master_silent=silent)
+        assert repr(rec) == repr(tk)
         assert (a.sent is None) == (b.sent is None)
         if a.sent is not None:
             assert b.sent is not None and a.sent.to_wire() == b.sent.to_wire()

@@ -20,8 +20,9 @@ from bridge.logs.columns import (
     LAYOUT,
     ColumnsError,
     decode_batch,
+    encode_packed,
     encode_rows,
-    row_packer,
+    pack_source,
     row_struct,
     row_tuples,
 )
@@ -121,13 +122,27 @@ def test_tick_batches_round_trip_exactly(tmp_path, threaded):
         assert md["fields"].startswith("t_ns:int64,p_m:3xfloat64,v_m:3xfloat64,taken_seq:int64")
 
 
-def test_row_packer_and_schema_follow_the_record_fields():
+def _batch_rows(slog: SessionLog, topic: str) -> list[bytes]:
+    return slog._batches[topic].rows
+
+
+def test_a_record_and_its_values_pack_to_the_same_row_as_row_struct(tmp_path):
     fields = TICKS["/slave/tick"]
     tk = slave_tick(3)
-    assert row_packer(fields)(tk) == row_struct(fields).pack(
+    expected = row_struct(fields).pack(
         tk.t_ns, *tk.p_s, tk.f_e, tk.taken_seq, tk.taken_boot, tk.holding, *tk.x_sd, tk.mode,
         tk.k, tk.segment, tk.f_e_true,
     )  # fmt: skip
+    rec = Recorder(tmp_path / "rows.mcap", clock_offset_ns=0, threaded=False)
+    slog = SessionLog(rec, "slave")
+    slog.tick("/slave/tick", tk)  # the record object (the services)
+    slog.row_sink("/slave/tick")(*tk.row())  # its values (the simulator)
+    assert _batch_rows(slog, "/slave/tick") == [expected, expected]
+    with pytest.raises(TypeError):
+        slog.row_sink("/slave/tick")(*tk.row()[:-1])  # a value short: refused at the call
+    rec.close()
+    with pytest.raises(ValueError, match="public identifier"):
+        pack_source([("_b", "float")], lambda n: n)  # would shadow the adder's own names
     from bridge.logs.session import tick_batch_schema
 
     props = json.loads(tick_batch_schema("/slave/tick")[1])["properties"]["columns"]["properties"]
@@ -311,11 +326,9 @@ def test_wire_bytes_are_the_sent_bytes_or_encoded_afresh():
 def test_encode_rows_matches_the_packed_path():
     fields = TICKS["/master/tick"]
     recs = [master_tick(i) for i in range(10)]
-    rec_rows = [r.row() for r in recs]
-    from bridge.logs.columns import encode_packed
-
-    pack = row_packer(fields)
-    assert encode_rows(fields, rec_rows) == encode_packed(fields, [pack(r) for r in recs])
+    pack = row_struct(fields).pack
+    packed = [pack(r.t_ns, *r.p_m, *r.v_m, *r.row()[3:]) for r in recs]
+    assert encode_rows(fields, [r.row() for r in recs]) == encode_packed(fields, packed)
 
 
 def test_the_simulators_synchronous_recorder_flushes_too(tmp_path):
