@@ -214,13 +214,41 @@ class WireBytes:
 
     Two generations of `limit` entries each: the messages of the last `limit` to
     2 x `limit` sends are found (1 000 m2s a second: 0.5 to 1 s of flight time), and few
-    objects are kept alive for the garbage collector to walk."""
+    objects are kept alive for the garbage collector to walk.
+
+    The records of message objects (`SessionLog.tx_msg`, `rx_msg`) wait in `pending`, in
+    the order they happened, and are encoded and written together (`drain`) before a tick
+    batch is written and at the recorder's close: the same records in the same order, but
+    done in one tight loop every 100 ms of log time instead of spread over the control
+    periods (a quarter of their cost: the encoder and the writer stay in the CPU's caches).
+    Messages are immutable once sent, so encoding them later gives the same bytes."""
 
     def __init__(self, limit: int = 512) -> None:
         self.sent: dict[int, tuple[object, bytes]] = {}
         """id(msg) -> (msg, bytes); the reference keeps the id from being reused."""
         self.older: dict[int, tuple[object, bytes]] = {}
         self.limit = limit
+        self.pending: list[tuple[int, int, Any, bool]] = []
+        """(channel, log time, message, sent) of each record not yet written."""
+        self.rec: Recorder | None = None
+        """The recorder of every session sharing this (`drain` writes there)."""
+
+    def drain(self) -> None:
+        """Write the pending records (`keep`'s bytes for a sent one, `of`'s for a received
+        one), in order."""
+        pending = self.pending
+        if not pending:
+            return
+        assert self.rec is not None  # set by the first SessionLog
+        write, keep, of = self.rec.write, self.keep, self.of
+        try:
+            for ch, t_ns, msg, sent in pending:
+                if sent:
+                    write(ch, t_ns, keep(msg), t_ns, msg.seq)
+                else:
+                    write(ch, t_ns, of(msg), msg.t_send_ns, msg.seq)
+        finally:
+            pending.clear()  # never twice, even when one failed to encode
 
     def keep(self, msg) -> bytes:
         """`msg.to_wire()`, remembered for `of`."""
@@ -249,7 +277,12 @@ class SessionLog:
         objects (the simulator), for `tx_msg` / `rx_msg`."""
         self.rec = rec
         self.role = role
-        self.wire_bytes = wire_bytes if wire_bytes is not None else WireBytes()
+        self.wire_bytes = wb = wire_bytes if wire_bytes is not None else WireBytes()
+        if wb.rec is None:
+            wb.rec = rec
+        elif wb.rec is not rec:
+            raise ValueError("sessions sharing their WireBytes must share their recorder")
+        self._pending = wb.pending
         self._ch: dict[tuple[str, str], int] = {}
         self._batches: dict[str, _TickBatch] = {}
         self._tx: dict[str, int] = {}
@@ -289,18 +322,19 @@ class SessionLog:
 
     def tx_msg(self, topic: str, t_ns: int, msg) -> None:
         """`tx` of a message object: encoded once, the bytes kept for its `rx_msg`
-        (`WireBytes.keep`)."""
+        (`WireBytes.keep`); written with the next tick batch (`WireBytes.drain`)."""
         ch = self._tx.get(topic)
         if ch is None:
             ch = self._tx[topic] = self.wire_channel(topic, "tx")
-        self.rec.write(ch, t_ns, self.wire_bytes.keep(msg), t_ns, msg.seq)
+        self._pending.append((ch, t_ns, msg, True))
 
     def rx_msg(self, topic: str, t_ns: int, msg) -> None:
-        """`rx` of a message object, with the bytes it was sent as (`WireBytes.of`)."""
+        """`rx` of a message object, with the bytes it was sent as (`WireBytes.of`);
+        written with the next tick batch."""
         ch = self._rx.get(topic)
         if ch is None:
             ch = self._rx[topic] = self.wire_channel(topic, "rx")
-        self.rec.write(ch, t_ns, self.wire_bytes.of(msg), msg.t_send_ns, msg.seq)
+        self._pending.append((ch, t_ns, msg, False))
 
     def rejected(self, key: str, t_ns: int, payload: bytes, kind: str) -> None:
         ck = ("/rejected", key + kind)
@@ -374,6 +408,7 @@ class SessionLog:
         return b
 
     def _emit(self, b: _TickBatch) -> None:
+        self.wire_bytes.drain()  # the messages of the batch's time first, as they happened
         rows, b.rows = b.rows, []
         first, b.first = b.first, b.first + len(rows)
         t1 = int.from_bytes(rows[-1][:8], "little", signed=True)  # t_ns: the first field
@@ -382,6 +417,7 @@ class SessionLog:
     def flush(self) -> None:
         """Write the open tick batches (the recorder's `close()` calls this first). Call
         it from the thread that calls `tick`, or after that thread stopped."""
+        self.wire_bytes.drain()
         for b in self._batches.values():
             if b.rows:
                 self._emit(b)

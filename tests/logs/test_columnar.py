@@ -342,3 +342,54 @@ def test_the_simulators_synchronous_recorder_flushes_too(tmp_path):
     rec.close()
     msgs, _, complete = read_log(path)
     assert complete and len(tick_columns(msgs, "/master/tick")["t_ns"]) == 1000
+
+
+def test_message_records_wait_for_the_next_tick_batch_and_keep_their_order(tmp_path):
+    """The simulator's message records (`tx_msg`, `rx_msg`) are written together, before
+    the tick batch of their time and at the close: the same records, bytes and order as
+    written one by one."""
+    path = tmp_path / "msgs.mcap"
+    rec = Recorder(path, clock_offset_ns=0, threaded=False)
+    wb = WireBytes()
+    m_log, s_log = SessionLog(rec, "master", wb), SessionLog(rec, "slave", wb)
+    sent = []
+    for i in range(300):
+        t = i * 1_000_000
+        msg = MasterToSlave(i + 1, t, (0.1, 0.2, 0.3), (0.0, 0.0, 0.0), 1.0, True, 7)
+        m_log.tx_msg("/m2s/state", t, msg)
+        s_log.rx_msg("/m2s/state", t + 100_000_000, msg)  # the slave's view, 100 ms later
+        sent.append(msg)
+        if i == 150:
+            assert wb.pending  # not written yet: nothing encoded in the period
+        m_log.tick("/master/tick", master_tick(i, dt_ns=1_000_000))
+    rec.close()
+    assert not wb.pending
+    msgs, _, complete = read_log(path)
+    assert complete
+    tx = [m for m in msgs if m.topic == "/m2s/state" and m.metadata["role"] == "master"]
+    rx = [m for m in msgs if m.topic == "/m2s/state" and m.metadata["role"] == "slave"]
+    assert [m.data for m in tx] == [m.data for m in rx] == [m.to_wire() for m in sent]
+    assert [m.log_time for m in rx] == [i * 1_000_000 + 100_000_000 for i in range(300)]
+    assert [m.publish_time for m in rx] == [m.t_send_ns for m in sent]
+
+
+def test_sessions_sharing_wire_bytes_share_one_recorder_and_a_bad_message_is_written_never(
+    tmp_path,
+):
+    wb = WireBytes()
+    rec = Recorder(tmp_path / "a.mcap", clock_offset_ns=0, threaded=False)
+    slog = SessionLog(rec, "master", wb)
+    other = Recorder(tmp_path / "b.mcap", clock_offset_ns=0, threaded=False)
+    with pytest.raises(ValueError, match="share their recorder"):
+        SessionLog(other, "slave", wb)
+    other.close()
+
+    class Broken(MasterToSlave):
+        def to_wire(self) -> bytes:
+            raise RuntimeError("no encoding")
+
+    slog.tx_msg("/m2s/state", 0, Broken(1, 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, True, 7))
+    with pytest.raises(RuntimeError, match="no encoding"):
+        slog.flush()
+    assert not wb.pending  # dropped, not retried at every later flush
+    rec.close()
