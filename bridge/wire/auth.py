@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import importlib
 import os
 import secrets
 import stat
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from bridge.wire.messages import WireError
 
@@ -62,15 +65,54 @@ def load_key(path: str | Path) -> bytes:
     return key
 
 
+def hmac_states(key: bytes) -> tuple[Any, Any]:
+    """HMAC-SHA256's (inner, outer) SHA-256 states for `key` (at most one block long):
+    they have absorbed the key XOR ipad and XOR opad (RFC 2104)."""
+    if len(key) > _BLOCK:
+        raise ValueError(f"an HMAC key of at most {_BLOCK} bytes, got {len(key)}")
+    padded = key.ljust(_BLOCK, b"\0")
+    inner = _SHA256(bytes(b ^ 0x36 for b in padded))
+    outer = _SHA256(bytes(b ^ 0x5C for b in padded))
+    return inner, outer
+
+
 def key_file_is_private(path: str | Path) -> bool:
     """False when group or others may read the key file."""
     return not (Path(path).stat().st_mode & (stat.S_IRWXG | stat.S_IRWXO))
 
 
-class Authenticator:
-    """Signs and verifies the messages of one pair and one direction."""
+def _sha256_builtin() -> Callable[[bytes], Any]:
+    """CPython's own SHA-256 (`_sha2` from 3.12, `_sha256` before; HACL*'s verified code
+    from 3.12), else hashlib's (OpenSSL's).
 
-    __slots__ = ("context", "_base")
+    Why not OpenSSL's: in the services a MAC is computed once a message, between the
+    network's and the interpreter's work, and OpenSSL 3's digest calls (provider dispatch,
+    context copies) are slow from a cold cache: measured in `benchmarks/latency.py`, the
+    MAC added 10 % to the services' one-way p50 through `hmac` on OpenSSL, 6 % through
+    this one (a MAC that costs nothing: 1 %). Warm, both take 1.5-2 us."""
+    for name in ("_sha2", "_sha256"):
+        try:
+            ctor: Callable[[bytes], Any] = importlib.import_module(name).sha256
+            return ctor
+        except (ImportError, AttributeError):
+            continue
+    return hashlib.sha256
+
+
+_SHA256 = _sha256_builtin()
+_BLOCK = 64
+"""SHA-256's block size: HMAC pads the key to it (RFC 2104)."""
+
+
+class Authenticator:
+    """Signs and verifies the messages of one pair and one direction.
+
+    HMAC-SHA256 (RFC 2104) from two SHA-256 states made once per key: the inner one has
+    absorbed (key XOR ipad) and the context, the outer one (key XOR opad); a message's MAC
+    is outer(inner(payload)) truncated, the same bytes as `hmac.new(key, context +
+    payload, sha256)` (tests check it against `hmac` and RFC 4231's vectors)."""
+
+    __slots__ = ("context", "_inner", "_outer")
 
     def __init__(self, key: bytes, pair: str, direction: str) -> None:
         if len(key) != KEY_BYTES:
@@ -78,14 +120,16 @@ class Authenticator:
         if direction not in DIRECTIONS:
             raise ValueError(f"unknown direction {direction!r}; one of {', '.join(DIRECTIONS)}")
         self.context = f"ammt/1/{pair}/{direction}\0".encode()
-        base = hmac.new(key, digestmod=hashlib.sha256)
-        base.update(self.context)
-        self._base = base
+        self._inner, self._outer = hmac_states(key)
+        self._inner.update(self.context)
 
     def mac(self, payload: bytes) -> bytes:
-        h = self._base.copy()
-        h.update(payload)
-        return h.digest()[:MAC_BYTES]
+        inner = self._inner.copy()
+        inner.update(payload)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        tag: bytes = outer.digest()[:MAC_BYTES]
+        return tag
 
     def sign(self, payload: bytes) -> bytes:
         """The payload with its MAC appended."""

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from bridge.net.pairing import QUIET_KINDS, PairReply, PairRequest, PeerFilter, params_digest
-from bridge.wire.auth import MAC_BYTES, Authenticator, PairKeyError, generate_key, load_key
+from bridge.wire.auth import (
+    MAC_BYTES,
+    Authenticator,
+    PairKeyError,
+    generate_key,
+    hmac_states,
+    load_key,
+)
 from bridge.wire.messages import WireError
 
 MS = 1_000_000
@@ -180,6 +190,42 @@ def test_mac_round_trip_and_per_direction_context():
         m2s.verify(bytes(tampered))
     with pytest.raises(WireError):
         m2s.verify(b"short")
+
+
+@pytest.mark.parametrize(
+    ("key", "data", "expected"),
+    [  # RFC 4231, test cases 1, 2 and 4 (keys of one block or less)
+        (
+            b"\x0b" * 20,
+            b"Hi There",
+            "b0344c61d8db38535ca8afceaf0bf12b881dc200c9833da726e9376c2e32cff7",
+        ),
+        (
+            b"Jefe",
+            b"what do ya want for nothing?",
+            "5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843",
+        ),
+        (
+            bytes(range(1, 26)),
+            b"\xcd" * 50,
+            "82558a389a443c0ea4cc819899f2083a85f0faa3e578f8077a2e3ff46729665b",
+        ),
+    ],
+)
+def test_the_hmac_states_give_rfc_4231s_hmac_sha256(key, data, expected):
+    inner, outer = hmac_states(key)
+    inner.update(data)
+    outer.update(inner.digest())
+    assert outer.hexdigest() == expected
+
+
+@given(st.binary(min_size=32, max_size=32), st.text(max_size=40), st.binary(max_size=300))
+def test_the_mac_is_hmac_sha256_of_the_context_and_payload_truncated(key, pair, payload):
+    for direction in ("m2s", "pair-reply"):
+        a = Authenticator(key, pair, direction)
+        expected = hmac.new(key, a.context + payload, hashlib.sha256).digest()[:MAC_BYTES]
+        assert a.mac(payload) == expected
+        assert a.mac(payload) == expected  # the per-key states are copied, never used up
 
 
 def test_key_files(tmp_path):
