@@ -88,7 +88,7 @@ def _sha256_builtin() -> Callable[[bytes], Any]:
     Why not OpenSSL's: in the services a MAC is computed once a message, between the
     network's and the interpreter's work, and OpenSSL 3's digest calls (provider dispatch,
     context copies) are slow from a cold cache: measured in `benchmarks/latency.py`, the
-    MAC added 10 % to the services' one-way p50 through `hmac` on OpenSSL, 6 % through
+    MAC added 10 % to the services' one-way p50 through `hmac` on OpenSSL, 5-6 % through
     this one (a MAC that costs nothing: 1 %). Warm, both take 1.5-2 us."""
     for name in ("_sha2", "_sha256"):
         try:
