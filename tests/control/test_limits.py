@@ -12,7 +12,7 @@ import dataclasses
 import math
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from bridge.control.limits import (
@@ -392,12 +392,13 @@ finite_pt = st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1))
 
 @HYP
 @given(v=unit, cmd=finite_pt, p_s=finite_pt, f_e=st.floats(allow_nan=True))
+@example(v=(0.0, 0.0, 1.0), cmd=(0.0, 0.0, 0.0), p_s=(0.0, 0.0, 1.0), f_e=-math.inf)
 def test_ceiling_property_never_deeper_above_the_limit(v, cmd, p_s, f_e):
     r = math.hypot(*v)
     n = (v[0] / r, v[1] / r, v[2] / r)
     c = ContactForceCeiling(7.0, n)
     out = c.step(cmd, p_s, f_e)
-    if f_e <= 7.0:
+    if -math.inf < f_e <= 7.0:  # -inf and NaN are no reading: treated as over the limit
         assert out is cmd
         return
     depth = sum((o - p) * k for o, p, k in zip(out, p_s, n, strict=True))
