@@ -1,8 +1,9 @@
 """One tick object per side: everything a master or slave does in one control period
 besides talking to hardware and the network.
 
-The simulator, the services and re-simulation all call `MasterStation.tick` and
-`SlaveStation.tick`; none of them re-implements a part of it. A station owns its controller
+The services and re-simulation call `MasterStation.tick` and `SlaveStation.tick`, the
+simulator `step` and, when it logs, `record` (the two halves of `tick`); none of them
+re-implements a part of it. A station owns its controller
 (`MasterController`, `SlaveController`), the record of model updates and resets (master),
 the energy meter of eq. (30) (master), the hold-on-silence policy (slave) and the send
 schedule, and returns a typed tick record (`MasterTick`, `SlaveTick`): the controller's
@@ -128,8 +129,9 @@ class MasterStation:
         scale: float = 1.0,
         arrival_ns: int | None = None,
     ) -> float:
-        """The period's work without its record (a caller that keeps none: the simulator
-        without a log); returns E_m. `tick` is this plus the record. `arrival_ns`: when
+        """The period's work without its record object (the simulator, which logs the
+        record's values through `record` when it logs); returns E_m. `tick` is this plus
+        `record`. `arrival_ns`: when
         `msg` arrived (None: now, as in the simulator, which delivers at the tick)."""
         c = self.ctrl
         if msg is not None:
@@ -248,8 +250,9 @@ class SlaveStation:
         master_silent: bool = False,
         arrival_ns: int | None = None,
     ) -> Vec3:
-        """The period's work without its record (the simulator without a log); returns the
-        position command x_sd. `tick` is this plus the record; `arrival_ns` as in
+        """The period's work without its record object (the simulator; as
+        `MasterStation.step`); returns the position command x_sd. `tick` is this plus
+        `record`; `arrival_ns` as in
         `MasterStation.step`."""
         c = self.ctrl
         if msg is not None:

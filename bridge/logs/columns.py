@@ -23,6 +23,7 @@ The old layout (one msgpack array per record, no `layout` metadata) still reads:
 from __future__ import annotations
 
 import functools
+import keyword
 import struct
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from itertools import chain
@@ -78,7 +79,7 @@ def pack_source(fields: Fields, value: Callable[[str], str]) -> tuple[str, str]:
     with `array` after a `zip` of the rows takes about twice as long)."""
     pre, args = [], []
     for name, kind in fields:
-        if not name.isidentifier() or name.startswith("_"):
+        if not name.isidentifier() or keyword.iskeyword(name) or name.startswith("_"):
             raise ValueError(f"field name {name!r} is not a public identifier")
         if kind == "vec3":
             if value(name) != name:

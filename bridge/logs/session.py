@@ -120,16 +120,17 @@ def tick_channel_metadata(topic: str) -> dict[str, str]:
 
 
 _ADDER = """\
-def {name}({params}, *, _b=_b, _pack=_pack, _emit=_emit, _span=_span, _most=_most):
+def {name}({params}, *, _b=_b, _pack=_pack, _emit=_emit, _span=_span, _most=_most, _len=len):
 {pre}    _rows = _b.rows
     _rows.append({call})
-    if len(_rows) == 1:
+    if _len(_rows) == 1:
         _b.t0 = {t_ns}
-    elif {t_ns} - _b.t0 >= _span or len(_rows) >= _most:
+    elif {t_ns} - _b.t0 >= _span or _len(_rows) >= _most:
         _emit(_b)
 """
 """A tick batch's row adder: the row packed (`bridge.logs.columns.pack_source`), and the
-batch written once it spans `TICK_BATCH_S` of log time or holds `TICK_BATCH_ROWS` rows."""
+batch written once it spans `TICK_BATCH_S` of log time or holds `TICK_BATCH_ROWS` rows.
+Every name of its own starts with "_" (fields may not), so no field shadows one."""
 
 
 class _TickBatch:
@@ -152,7 +153,7 @@ class _TickBatch:
         }
         names = [n for n, _ in self.fields]
         for name, params, value in (
-            ("add_record", "r", lambda n: f"r.{n}"),
+            ("add_record", "_r", lambda n: f"_r.{n}"),
             ("add_row", ", ".join(names), lambda n: n),
         ):
             pre, call = pack_source(self.fields, value)
@@ -241,14 +242,18 @@ class WireBytes:
             return
         assert self.rec is not None  # set by the first SessionLog
         write, keep, of = self.rec.write, self.keep, self.of
-        try:
-            for ch, t_ns, msg, sent in pending:
+        failed: Exception | None = None
+        for ch, t_ns, msg, sent in pending:
+            try:
                 if sent:
                     write(ch, t_ns, keep(msg), t_ns, msg.seq)
                 else:
                     write(ch, t_ns, of(msg), msg.t_send_ns, msg.seq)
-        finally:
-            pending.clear()  # never twice, even when one failed to encode
+            except Exception as e:  # this record is lost; the others are still written
+                failed = failed or e
+        pending.clear()  # each once, also the one that failed
+        if failed is not None:
+            raise failed
 
     def keep(self, msg) -> bytes:
         """`msg.to_wire()`, remembered for `of`."""
@@ -415,8 +420,9 @@ class SessionLog:
         self.rec.write_later(b.ch, b.t0, partial(encode_packed, b.fields, rows), t1, first)
 
     def flush(self) -> None:
-        """Write the open tick batches (the recorder's `close()` calls this first). Call
-        it from the thread that calls `tick`, or after that thread stopped."""
+        """Write the pending message records and the open tick batches (the recorder's
+        `close()` calls this first). Call it from the thread that calls `tick`, or after
+        that thread stopped."""
         self.wire_bytes.drain()
         for b in self._batches.values():
             if b.rows:

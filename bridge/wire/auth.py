@@ -82,7 +82,7 @@ def key_file_is_private(path: str | Path) -> bool:
 
 
 def _sha256_builtin() -> Callable[[bytes], Any]:
-    """CPython's own SHA-256 (`_sha2` from 3.12, `_sha256` before; HACL*'s verified code
+    """CPython's own SHA-256 (`_sha2` from 3.12, `_sha256` on 3.10 and 3.11; HACL*'s verified code
     from 3.12), else hashlib's (OpenSSL's).
 
     Why not OpenSSL's: in the services a MAC is computed once a message, between the

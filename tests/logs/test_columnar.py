@@ -141,8 +141,9 @@ def test_a_record_and_its_values_pack_to_the_same_row_as_row_struct(tmp_path):
     with pytest.raises(TypeError):
         slog.row_sink("/slave/tick")(*tk.row()[:-1])  # a value short: refused at the call
     rec.close()
-    with pytest.raises(ValueError, match="public identifier"):
-        pack_source([("_b", "float")], lambda n: n)  # would shadow the adder's own names
+    for bad in ("_b", "class", "p m"):  # "_": the adder's own names; no keyword, no space
+        with pytest.raises(ValueError, match="public identifier"):
+            pack_source([(bad, "float")], lambda n: n)
     from bridge.logs.session import tick_batch_schema
 
     props = json.loads(tick_batch_schema("/slave/tick")[1])["properties"]["columns"]["properties"]
@@ -152,6 +153,28 @@ def test_a_record_and_its_values_pack_to_the_same_row_as_row_struct(tmp_path):
     bad = msgpack.packb({"version": 1, "rows": 2, "columns": {n: b"\0" * 8 for n, _ in fields}})
     with pytest.raises(ColumnsError):
         decode_batch(fields, bad)
+
+
+def test_fields_named_like_python_builtins_still_pack(tmp_path, monkeypatch):
+    """The adders' own names all start with "_": a field called `len`, `r` or `rows` (a
+    record type of the future) cannot shadow them."""
+    from bridge.logs import session
+
+    fields = (("t_ns", "int"), ("len", "float"), ("r", "vec3"), ("rows", "bool"))
+    monkeypatch.setitem(session.TICKS, "/test/tick", fields)
+    rec = Recorder(tmp_path / "names.mcap", clock_offset_ns=0, threaded=False)
+    slog = SessionLog(rec, "test")
+
+    class Rec:
+        t_ns, len, r, rows = 7, 1.5, (1.0, 2.0, 3.0), True
+
+    slog.tick("/test/tick", Rec())  # type: ignore[arg-type]
+    slog.row_sink("/test/tick")(8, 2.5, (4.0, 5.0, 6.0), False)
+    assert _batch_rows(slog, "/test/tick") == [
+        row_struct(fields).pack(7, 1.5, 1.0, 2.0, 3.0, True),
+        row_struct(fields).pack(8, 2.5, 4.0, 5.0, 6.0, False),
+    ]
+    rec.close()
 
 
 def write_old_layout(path, masters) -> None:
@@ -354,7 +377,7 @@ def test_message_records_wait_for_the_next_tick_batch_and_keep_their_order(tmp_p
     m_log, s_log = SessionLog(rec, "master", wb), SessionLog(rec, "slave", wb)
     sent = []
     for i in range(300):
-        t = i * 1_000_000
+        t = 10_000_000_000 + i * 1_000_000  # master_tick's times
         msg = MasterToSlave(i + 1, t, (0.1, 0.2, 0.3), (0.0, 0.0, 0.0), 1.0, True, 7)
         m_log.tx_msg("/m2s/state", t, msg)
         s_log.rx_msg("/m2s/state", t + 100_000_000, msg)  # the slave's view, 100 ms later
@@ -369,8 +392,15 @@ def test_message_records_wait_for_the_next_tick_batch_and_keep_their_order(tmp_p
     tx = [m for m in msgs if m.topic == "/m2s/state" and m.metadata["role"] == "master"]
     rx = [m for m in msgs if m.topic == "/m2s/state" and m.metadata["role"] == "slave"]
     assert [m.data for m in tx] == [m.data for m in rx] == [m.to_wire() for m in sent]
-    assert [m.log_time for m in rx] == [i * 1_000_000 + 100_000_000 for i in range(300)]
+    assert [m.log_time for m in rx] == [m.t_send_ns + 100_000_000 for m in sent]
     assert [m.publish_time for m in rx] == [m.t_send_ns for m in sent]
+    # in the file, each batch comes after every message sent in its time
+    batches = [i for i, m in enumerate(msgs) if m.topic == "/master/tick"]
+    assert len(batches) >= 3
+    for i in batches:
+        last_row = msgs[i].publish_time
+        before = {m.log_time for m in msgs[:i] if m.topic == "/m2s/state"}
+        assert {m.log_time for m in tx if m.log_time <= last_row} <= before
 
 
 def test_sessions_sharing_wire_bytes_share_one_recorder_and_a_bad_message_is_written_never(
@@ -388,8 +418,13 @@ def test_sessions_sharing_wire_bytes_share_one_recorder_and_a_bad_message_is_wri
         def to_wire(self) -> bytes:
             raise RuntimeError("no encoding")
 
-    slog.tx_msg("/m2s/state", 0, Broken(1, 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, True, 7))
+    good = [MasterToSlave(i, i, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, True, 7) for i in (1, 3)]
+    slog.tx_msg("/m2s/state", 1, good[0])
+    slog.tx_msg("/m2s/state", 2, Broken(2, 2, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, True, 7))
+    slog.tx_msg("/m2s/state", 3, good[1])
     with pytest.raises(RuntimeError, match="no encoding"):
         slog.flush()
     assert not wb.pending  # dropped, not retried at every later flush
     rec.close()
+    msgs, _, complete = read_log(tmp_path / "a.mcap")
+    assert complete and [m.data for m in msgs] == [m.to_wire() for m in good]  # the others
