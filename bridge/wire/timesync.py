@@ -90,7 +90,7 @@ class ClockSync:
         self._bins: deque[tuple[float, float, int, int]] = deque(maxlen=FIT_BINS)
         """Closed bins: (own time, offset, exchanges used, lowest rtt)."""
         self._cur: list[tuple[int, int, int, int]] = []
-        """(t4, offset*2, rtt, t2 - t1) of the open bin."""
+        """((t1 + t4) / 2, offset*2, rtt, t2 - t1) of the open bin's exchanges."""
         self._cur_start: int | None = None
         self._out_raw = IntRing(keep)
         """t2 - t1 of recent exchanges: the own-to-peer delay plus the offset."""
@@ -126,7 +126,9 @@ class ClockSync:
             elif t4 - self._cur_start >= BIN_NS:
                 self._close_bin()
                 self._cur_start = t4
-            self._cur.append((t4, (t2 - t1) + (t3 - t4), rtt, t2 - t1))
+            # the exchange's offset is the offset at the middle of t1 and t4 (own clock):
+            # timed at t4, a drifting clock would bias the line by drift x rtt / 2
+            self._cur.append(((t1 + t4) // 2, (t2 - t1) + (t3 - t4), rtt, t2 - t1))
             self._out_raw.append(t2 - t1)
             self._in_raw.append(t4 - t3)
             self._rtt.append(rtt)
@@ -224,7 +226,7 @@ def _r(v: float | np.floating) -> float:
 
 def _bin(a: np.ndarray) -> tuple[float, float, int, int]:
     """(mean own time and median offset of the low-rtt exchanges, how many, the lowest rtt)
-    of one bin's (t4, 2*offset, rtt, t2 - t1) rows."""
+    of one bin's ((t1 + t4) / 2, 2*offset, rtt, t2 - t1) rows."""
     rtt = a[:, 2]
     k = max(1, int(np.ceil(LOW_FRACTION * len(a))))
     low = np.argpartition(rtt, k - 1)[:k] if k < len(a) else np.arange(len(a))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from bridge.control.params import ControlParams
@@ -49,6 +49,7 @@ def exchanges(
     drift_ppm=st.floats(-100, 100),
     d_ms=st.floats(0.05, 500.0),
 )
+@example(offset_s=0.0, drift_ppm=-100.0, d_ms=491.0)  # timed at t4: 50.09 us off
 def test_symmetric_path_gives_the_offset_and_both_delays(offset_s, drift_ppm, d_ms):
     rows, true_off, t_end = exchanges(
         4000, offset_s * 1e9, drift_ppm, lambda r: d_ms, lambda r: d_ms
