@@ -610,7 +610,8 @@ def timing_verdict(summary: dict, target_hz: float) -> tuple[str, list[str]]:
 
 def verdict_line(summary: dict) -> str:
     """The demo's last line on timing, e.g. `demo: timing OK (master 999.8 Hz of 1000 Hz,
-    lateness p99 0.12 ms, no watchdog event)`."""
+    lateness p99 0.12 ms, 0 overruns, worst second p99 0.003 ms, no watchdog event)`; the
+    hypervisor's steal time in the worst second is named when there was some."""
     rate, late = summary.get("master_rate_hz"), summary.get("master_lateness_us_p99")
     if summary.get("verdict") == "OK":
         worst = summary.get("master_worst_second") or {}
@@ -619,6 +620,8 @@ def verdict_line(summary: dict) -> str:
         extra = "" if over is None else f", {over} overrun{'s' if over != 1 else ''}"
         if w99 is not None:
             extra += f", worst second p99 {_g(w99 / 1e3)} ms"
+            if worst.get("steal_ms"):  # a late second on a VM: whose CPU time it was
+                extra += f" with {worst['steal_ms']:.0f} ms of steal"
         return (
             f"demo: timing OK (master {_g(rate)} Hz of {_g(summary.get('master_target_hz'))} "
             f"Hz, lateness p99 {_g(None if late is None else late / 1e3)} ms{extra}, "

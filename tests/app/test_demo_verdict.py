@@ -216,3 +216,12 @@ def test_a_late_second_on_a_virtual_machine_names_the_hosts_steal_time():
     del worst["steal_ms"]
     s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
     assert "steal_ms" not in s["master_worst_second"]
+    # under the WARN thresholds the OK line still says whose CPU time the late second was
+    ms["loop"].update(overruns=7, run={"overrun_fraction": 7 / 14_000})
+    worst.update(overruns=7, steal_ms=110.0)
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert s["verdict"] == "OK"
+    assert "worst second p99 0.9 ms with 110 ms of steal" in verdict_line(s)
+    worst["steal_ms"] = 0.0
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert "steal" not in verdict_line(s)
