@@ -101,9 +101,34 @@ class ForceSensor(_Device):
     def read(self) -> Vec3:
         """The latest force the environment applies to the tool (N), bias removed."""
 
+    def read_sample(self) -> tuple[Vec3, int | None]:
+        """`read()` and which of the sensor's samples it is (the sensor's own sequence
+        number), from the same sample, so that a caller can tell a new sample from the last
+        one read again; the number is None (the default) when every read is a new
+        measurement (a simulated sensor)."""
+        return self.read(), None
+
     @abstractmethod
     def bias(self) -> None:
         """Tare: the current reading becomes zero (no contact may be present)."""
+
+
+class NewSample:
+    """Tells a force sensor's new sample from its last one read again: called with each
+    period's sample number (`ForceSensor.read_sample`), True when it moved on since the
+    previous call or is None (a sensor without numbers: every read is new)."""
+
+    __slots__ = ("_last",)
+
+    def __init__(self) -> None:
+        self._last: int | None = None
+
+    def __call__(self, sample: int | None) -> bool:
+        if sample is None:
+            return True
+        new = sample != self._last
+        self._last = sample
+        return new
 
 
 @runtime_checkable

@@ -653,6 +653,13 @@ class NetFTSensor(ForceSensor):
         w = self.frames(self._fresh())[1]
         return (w[0], w[1], w[2])
 
+    def read_sample(self) -> tuple[Vec3, int]:
+        """`read()` and the sample's ft_sequence (the sensor's own counter, which never
+        resets): the same number as at the last call when nothing has arrived since."""
+        s = self._fresh()
+        w = self.frames(s)[1]
+        return (w[0], w[1], w[2]), s.ft_sequence
+
     def torque(self) -> Vec3:
         """Newest contact torque (N·m) about the sensor origin, in the base frame."""
         w = self.frames(self._fresh())[1]

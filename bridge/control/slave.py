@@ -28,6 +28,14 @@ Adaptive scheme (Sec. III, Fig. 4 and 5):
 Previous MMT and direct reflection: the slave always tracks the delayed master position;
 contact (f_e > f_sn, left at f_e < f_sn / 2) starts an RLS estimate whose value is sent
 k_rate_hz times a second with the contact position x_c.
+
+Both estimators take a period's (x_s, f_e) only when f_e is a new sample of the sensor's
+(`step`'s `f_fresh`). A sensor whose stream runs slower than the control loop, or stalls for
+a few periods, repeats its last reading while the robot moves on: each repeated reading
+pairs an old force with a new position, and on the proposed scheme's segments that pulls
+k_j down (a loaded 2-core machine running the FRI and Net F/T stand-ins repeated 63 % of
+the slave's readings; the median k_j was 0.46 of the object's local stiffness with them,
+1.03 without).
 """
 
 from __future__ import annotations
@@ -144,6 +152,8 @@ class SlaveController:
         self.p_cmd: Vec3 | None = None
         self.p_s: Vec3 = (0.0, 0.0, 0.0)
         self.f_e = 0.0
+        self.f_fresh = True
+        """Whether the last `step`'s f_e was a new sample of the sensor's."""
         self.master: MasterToSlave | None = None
         self.t_last_ns: int | None = None
         self._resume = False
@@ -189,9 +199,18 @@ class SlaveController:
         else:
             self.fc.start(x_s, f_md)
 
-    def step(self, t_ns: int, p_s: Vec3, f_e: float, msg: MasterToSlave | None) -> Vec3:
+    def step(
+        self,
+        t_ns: int,
+        p_s: Vec3,
+        f_e: float,
+        msg: MasterToSlave | None,
+        f_fresh: bool = True,
+    ) -> Vec3:
         """Inputs: time, robot position, measured normal force f_e, the latest master
-        message (or None). Returns the position command for the robot."""
+        message (or None), and whether f_e is a new sample (False: the sensor's previous
+        reading again; the control uses it, the stiffness estimators skip it). Returns the
+        position command for the robot."""
         dt = self.dt if self.t_last_ns is None else (t_ns - self.t_last_ns) * 1e-9
         if not 0.0 < dt <= MAX_DT_PERIODS * self.dt:
             # a late or repeated tick: one nominal period, so a stall is never integrated
@@ -204,6 +223,7 @@ class SlaveController:
         self.t_last_ns = t_ns
         self._receive(msg)
         self.p_s, self.f_e = p_s, f_e
+        self.f_fresh = f_fresh
         x_s = self._along(p_s)
         master = self.master
         if self._resume:
@@ -248,7 +268,7 @@ class SlaveController:
             elif f_e < 0.5 * p.f_sn:
                 self.seg.stop()  # lost the contact before a stiffness was computed
             else:
-                k = self.seg.step(x_s, f_e)
+                k = self.seg.step(x_s, f_e) if self.f_fresh else None
                 if k is not None:
                     self._new_k(k)
                     self.mode = _HOLD_CONTACT
@@ -258,7 +278,7 @@ class SlaveController:
                     return p_s
             return master.x_m
         if mode is _HOLD_CONTACT:
-            k = self.seg.step(x_s, f_e)
+            k = self.seg.step(x_s, f_e) if self.f_fresh else None
             if k is not None:
                 self._new_k(k)
             if master.rendering and master.f_md >= f_e:
@@ -271,7 +291,7 @@ class SlaveController:
                 assert self.x_hold is not None  # set on entering HOLD_CONTACT
                 return self.x_hold
         if self.mode is _FORCE:
-            k = self.seg.step(x_s, f_e)
+            k = self.seg.step(x_s, f_e) if self.f_fresh else None
             if k is not None:
                 self._new_k(k)
             if master.scale < 1.0:
@@ -320,7 +340,8 @@ class SlaveController:
         elif f_e < 0.5 * p.f_sn:
             self.contact = False
         if self.contact:
-            self.k = self.rls.step(self.x_contact - x_s, f_e)
+            if self.f_fresh:
+                self.k = self.rls.step(self.x_contact - x_s, f_e)
             if t_ns >= self.next_k_ns:
                 self.segment += 1
                 self.next_k_ns += self.k_period_ns

@@ -69,7 +69,7 @@ from typing import Any
 from bridge.services.steal import StealMeter
 from bridge.wire.clock import SHIFT_NS
 from bridge.wire.messages import thread_packer
-from devices.interfaces import DeviceError
+from devices.interfaces import DeviceError, NewSample
 
 log = logging.getLogger("ammt.servo")
 
@@ -1090,8 +1090,8 @@ def slave_layout() -> Layout:
         # stale, t0_ns, ticks, overruns, dropped
         "qddqqqqqqqdqqqqq",
         # the SlaveTick (t_ns p_s f_e taken_seq taken_boot holding x_sd mode k segment
-        # f_e_true), then lateness overruns sent_seq
-        "q3ddqq?3dqdqd" + "qqq",
+        # f_e_true f_fresh), then lateness overruns sent_seq
+        "q3ddqq?3dqdqd?" + "qqq",
     )
 
 
@@ -1180,6 +1180,7 @@ class SlaveServo(_ServoRole):
         exit_ns = wd.timeout_ns + wd.ramp_ns + EXIT_GRACE_NS
         push, wake = ch.ring.push, self.wake_fd
         net = _NetworkView(self, "holding position")
+        new_sample = NewSample()
         t_extras = 0
         i = 0
         t0 = None
@@ -1197,13 +1198,15 @@ class SlaveServo(_ServoRole):
                 return why
             wd.step(now, None if net.parent_gone else net.last_arrival)
             was_holding = st.holding
+            f, sample = sensor.read_sample()
             tk = st.tick(
                 now,
                 robot.position(),
-                along(n, sensor.read()),
+                along(n, f),
                 msg,
                 master_silent=wd.tripped,
                 arrival_ns=arrival or None,
+                f_fresh=new_sample(sample),
             )
             if tk.holding:
                 if not was_holding:
@@ -1225,6 +1228,7 @@ class SlaveServo(_ServoRole):
                     tk.k,
                     tk.segment,
                     tk.f_e_true,
+                    tk.f_fresh,
                     loop.lateness_ns[-1],
                     loop.overruns,
                     out.seq if out is not None else 0,

@@ -29,7 +29,7 @@ from bridge.services.servo import STATE_NAMES, LoopView, Servo, ServoError, slav
 from bridge.services.spool import RowSpool
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
 from bridge.wire.units import F_TARGET
-from devices.interfaces import ForceSensor, Robot
+from devices.interfaces import ForceSensor, NewSample, Robot
 
 log = logging.getLogger("ammt.slave")
 
@@ -71,6 +71,9 @@ class SlaveService(ServiceBase):
         self._servo_status: tuple | None = None
         self._rows_seen = 0
         self._was_holding = False
+        self.force_repeats = 0
+        """Periods whose force reading was the sensor's previous sample again (the
+        stiffness estimators skipped them: `SlaveController.step`'s f_fresh)."""
 
     def status(self, full: bool = False) -> dict:
         c = self.ctrl
@@ -83,6 +86,7 @@ class SlaveService(ServiceBase):
                 "episode": c.episode,
                 "holding": self.station.holding,
                 "telemetry_sent": self.telemetry_sent,
+                "force_repeats": self.force_repeats,
                 "t0_ns": self.t0_ns,
                 "pair_refused": dict(self.pairing.refused) if self.pairing else {},
                 "isolation": self.cfg.slave.isolation,
@@ -294,12 +298,13 @@ class SlaveService(ServiceBase):
                 vals[12],
                 vals[13],
                 vals[14],
+                vals[15],
             )
             if self._rows_seen == 0:  # the box is around where the robot started
                 self.t0_ns = t
                 self.log_limits(cfg.limits.make(self.f_target, tk.p_s, n), tk.p_s)
             if ep is not None:
-                self.publish_encoded(ep, t, tk, payload, vals[17])
+                self.publish_encoded(ep, t, tk, payload, vals[18])
             if tk.holding:
                 if not self._was_holding:
                     self._silent_since = t
@@ -314,6 +319,7 @@ class SlaveService(ServiceBase):
                     self._silent_since = None
                 log.info("master is back")
             self._was_holding = tk.holding
+            self.force_repeats += not tk.f_fresh
             if self._rows_seen % self._tele_every == 0 and ep is not None:
                 self._telemetry(t, tk)
             self.rows.append(
@@ -330,8 +336,8 @@ class SlaveService(ServiceBase):
             )
             self._rows_seen += 1
             t_ns.append(t)
-            late.append(vals[15])
-            over.append(vals[16])
+            late.append(vals[16])
+            over.append(vals[17])
         self.loop.add(t_ns, late, over)  # type: ignore[attr-defined]
 
     def _telemetry(self, now: int, tk) -> None:
@@ -392,6 +398,7 @@ class SlaveService(ServiceBase):
         slog = self.slog
         if slog is not None:
             slog.rec.metadata("link", ep.pump.settings.as_dict())
+        new_sample = NewSample()
         i = 0
         t0 = None
         self.state = "running"
@@ -416,14 +423,17 @@ class SlaveService(ServiceBase):
             msg = inbox.take()
             wd.step(now, inbox.last_arrival_ns)
             was_holding = st.holding
+            f, sample = sensor.read_sample()
             tk = st.tick(
                 now,
                 robot.position(),
-                along(n, sensor.read()),
+                along(n, f),
                 msg,
                 master_silent=wd.tripped,
                 arrival_ns=inbox.taken_arrival_ns,
+                f_fresh=new_sample(sample),
             )
+            self.force_repeats += not tk.f_fresh
             if tk.holding:
                 if not was_holding:
                     self._silent_since = now

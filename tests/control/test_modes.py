@@ -73,11 +73,15 @@ def run(
     scale_at: Callable[[int], float] = lambda i: 1.0,
     k_env_at: Callable[[int], float] | None = None,
     limits: SafetyLimits | None = None,
+    sample_every: int = 1,
+    flag_repeats: bool = True,
 ) -> tuple[list[Row], MasterController, SlaveController]:
     """The pair in lockstep over `path` (master positions, one per period). `scale_at(i)`:
     the master watchdog's scale in period i; `k_env_at(i)`: the object's stiffness then
     (default `k_env` throughout); `limits`: the slave's receive-side limits (none: the paper's
-    law unguarded)."""
+    law unguarded); `sample_every`: the force sensor takes a new sample every this many
+    periods and repeats it in between, which the slave is told (`f_fresh`) when
+    `flag_repeats`."""
     master = MasterController(params, DT)
     slave = SlaveController(params, DT)
     if limits is not None:
@@ -85,13 +89,16 @@ def run(
     x_s = path[0]
     s2m: SlaveToMaster | None = None
     rows: list[Row] = []
+    f_e = 0.0
     for i, x_m in enumerate(path):
         t = i * DT_NS
         s2m_in = s2m
         master.step((0.0, 0.0, x_m), (0.0, 0.0, 0.0), s2m_in)
         m2s = master.message(t, scale_at(i))
-        f_e = max(0.0, -(k_env if k_env_at is None else k_env_at(i)) * x_s)
-        cmd = slave.step(t, (0.0, 0.0, x_s), f_e, m2s)[2]
+        new = i % sample_every == 0
+        if new:
+            f_e = max(0.0, -(k_env if k_env_at is None else k_env_at(i)) * x_s)
+        cmd = slave.step(t, (0.0, 0.0, x_s), f_e, m2s, new or not flag_repeats)[2]
         s2m = slave.message(t)
         rows.append(
             Row(
@@ -577,6 +584,33 @@ def test_master_ignores_stale_messages(scheme):
 
 def m2s_msg(seq, z, f_md=0.0, rendering=False):
     return MasterToSlave(seq, seq * DT_NS, (0.0, 0.0, z), (0.0, 0.0, 0.0), f_md, rendering)
+
+
+def segment_ks(rows: list[Row]) -> list[float]:
+    """The stiffness of each segment the slave sent, in order."""
+    ks, seen = [], 0
+    for r in rows:
+        if r.s2m.segment != seen and r.s2m.segment > 0:
+            seen = r.s2m.segment
+            ks.append(r.s2m.k)
+    return ks
+
+
+@pytest.mark.parametrize("sample_every", [2, 3, 5])
+def test_adaptive_estimator_skips_a_repeated_force_sample(sample_every):
+    """A sensor slower than the loop repeats its last sample while the robot moves on.
+    Told which readings are repeats, the segment estimator sees only samples on the linear
+    object's line and every k_j is its stiffness; fed the repeats as samples, the pairs of
+    an old force and a new position pull the estimates down (here by 2, 4 and 8 %: the
+    longer a sample is repeated, the more)."""
+    path = press_and_hold(1.0)
+    told, _, _ = run(ControlParams(), path, lag_s=0.02, sample_every=sample_every)
+    ks = segment_ks(told)
+    assert len(ks) >= 5 and max(abs(k / 300.0 - 1.0) for k in ks) < 1e-9
+    fooled, _, _ = run(
+        ControlParams(), path, lag_s=0.02, sample_every=sample_every, flag_repeats=False
+    )
+    assert all(k / 300.0 < 0.99 for k in segment_ks(fooled))
 
 
 @pytest.mark.parametrize("scheme", [Scheme.ADAPTIVE, Scheme.MMT])

@@ -18,7 +18,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from devices.fri.kinematics import HOME, IiwaKinematics
-from devices.interfaces import DeviceError, FlangePoseSource, ForceSensor
+from devices.interfaces import DeviceError, FlangePoseSource, ForceSensor, NewSample
 from devices.netft import (
     CMD_SET_SOFTWARE_BIAS,
     CMD_START_BUFFERED,
@@ -153,6 +153,30 @@ def test_read_returns_the_newest_sample(sim):
         assert close_to(s.read(), (0.0, 0.0, 1.0), 1e-6)
         f.v = (0.0, 0.0, 3.0)
         assert wait_until(lambda: close_to(s.read(), (0.0, 0.0, 3.0), 1e-6))
+
+
+def test_read_sample_numbers_each_sample_and_repeats_the_number_of_a_repeat(sim):
+    """The sample number is the record's ft_sequence: it moves on with the stream (7000 /
+    rate a record) and stands still while nothing arrives, which is what tells the slave a
+    repeated reading from a new one (`NewSample`)."""
+    sim.force_fn = Value((0.0, 0.0, 2.0))
+    with NetFTSensor(LOCAL, sim.port, bias_on_open=False, timeout_s=2.0) as s:
+        f, n0 = s.read_sample()
+        assert close_to(f, (0.0, 0.0, 2.0), 1e-6) and f == s.read()
+        assert wait_until(lambda: s.read_sample()[1] > n0)
+        new = NewSample()
+        sim.stall()
+        time.sleep(0.05)  # what was in flight has arrived
+        _, n1 = s.read_sample()
+        assert new(n1) and not new(s.read_sample()[1]) and not new(n1)
+        sim.resume()
+        assert wait_until(lambda: new(s.read_sample()[1]))
+
+
+def test_new_sample_without_numbers_takes_every_reading_as_new():
+    new = NewSample()
+    assert all(new(None) for _ in range(3))
+    assert new(5) and not new(5) and new(6) and new(5)  # any change of number is new
 
 
 def test_bias_tares_force_and_torque(sim):

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,15 +112,34 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
     assert d["identical"] and d["roles"]["master"]["ticks"] == 24000
     assert all(v == 0 for v in d["roles"]["slave"]["max_diff"].values())
     # a log whose recorded outputs were altered is caught
-    import numpy as np
+    bad = tmp_path / "tampered.mcap"
+
+    def nudge_f_m(cols) -> bool:
+        big = np.flatnonzero(cols["f_m"] > 1.0)
+        if len(big):
+            cols["f_m"][big[0]] += 1e-6  # one tick's recorded output, in one batch
+        return bool(len(big))
+
+    rewrite_tick_batches(sim_log, bad, "/master/tick", nudge_f_m)
+    r = cli("replay", "--resim", str(bad), "--json")
+    assert r.returncode == 1
+    d = json.loads(r.stdout)
+    assert not d["identical"] and d["roles"]["master"]["max_diff"]["f_m"] == pytest.approx(
+        1e-6, rel=1e-3
+    )
+
+
+def rewrite_tick_batches(src: Path, dst: Path, topic: str, edit) -> None:
+    """`src` copied to `dst` with `topic`'s tick batches edited: `edit(columns)` changes the
+    decoded columns in place and says whether it changed something; batches after the first
+    changed one are copied as they are."""
     from mcap.writer import Writer
 
     from bridge.logs.columns import decode_batch, encode_rows, row_tuples
     from bridge.logs.session import TICKS
 
-    bad = tmp_path / "tampered.mcap"
-    msgs, meta, _ = read_log(sim_log)
-    with open(sim_log, "rb") as fin, open(bad, "wb") as fout:
+    _, meta, _ = read_log(src)
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
         reader = make_reader(fin)
         summary = reader.get_summary()
         w = Writer(fout)
@@ -135,26 +155,37 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
         }
         for name, data in meta.items():
             w.add_metadata(name, data)
-        fields = TICKS["/master/tick"]
+        fields = TICKS[topic]
         done = False
         for _, ch, m in reader.iter_messages():
             data = m.data
-            if ch.topic == "/master/tick" and not done:
+            if ch.topic == topic and not done:
                 cols = {k: v.copy() for k, v in decode_batch(fields, data).items()}
-                big = np.flatnonzero(cols["f_m"] > 1.0)
-                if len(big):
-                    cols["f_m"][big[0]] += 1e-6  # one tick's recorded output, in one batch
-                    rows = list(row_tuples(fields, cols))
-                    data = encode_rows(fields, rows)
+                if edit(cols):
+                    data = encode_rows(fields, list(row_tuples(fields, cols)))
                     done = True
             w.add_message(cids[ch.id], m.log_time, data, m.publish_time, m.sequence)
         w.finish()
-    r = cli("replay", "--resim", str(bad), "--json")
-    assert r.returncode == 1
+
+
+def test_resim_takes_each_slave_tick_s_force_freshness_from_the_log(sim_log, tmp_path):
+    """`f_fresh` is an input: the simulator's samples are all new; a log that says the
+    contact's samples were repeats re-runs to other stiffness estimates (the estimator skips
+    them), so re-simulation reads the flag from the log and does not assume it."""
+    flagged = tmp_path / "repeats.mcap"
+
+    def contact_samples_repeated(cols) -> bool:
+        touching = np.flatnonzero(cols["f_e"] > 0.5)
+        cols["f_fresh"][touching[::2]] = False
+        return bool(len(touching))
+
+    rewrite_tick_batches(sim_log, flagged, "/slave/tick", contact_samples_repeated)
+    r = cli("replay", "--resim", str(flagged), "--json")
+    assert r.returncode == 1, r.stdout + r.stderr
     d = json.loads(r.stdout)
-    assert not d["identical"] and d["roles"]["master"]["max_diff"]["f_m"] == pytest.approx(
-        1e-6, rel=1e-3
-    )
+    assert d["roles"]["master"]["identical"]  # only the slave's inputs changed
+    slave = d["roles"]["slave"]
+    assert not slave["identical"] and slave["max_diff"]["k"] > 0
 
 
 def test_replay_reproduces_recorded_timing_and_rate(sim_log, tmp_path):

@@ -466,6 +466,60 @@ def make_slave_devices(record: str) -> tuple[RecordingRobot, NoForce]:
     return RecordingRobot(record), NoForce()
 
 
+class HalfRateForce(NoForce):
+    """A sensor streaming at half the loop's rate: every sample is read twice."""
+
+    def __init__(self) -> None:
+        self.reads = 0
+
+    def read_sample(self):
+        self.reads += 1
+        return (0.0, 0.0, 0.0), self.reads // 2
+
+
+def make_half_rate_devices(record: str) -> tuple[RecordingRobot, HalfRateForce]:
+    return RecordingRobot(record), HalfRateForce()
+
+
+def test_the_slave_servo_tells_the_station_which_force_readings_are_repeats(tmp_path):
+    """The servo reads the sensor's sample numbers (`ForceSensor.read_sample`) and ticks the
+    station with `f_fresh`: from a sensor at half its rate, every other reading is a
+    repeat, in its rows (the log's /slave/tick) as the station took them."""
+    import functools
+
+    from bridge.control.station import SlaveTick
+
+    cfg = SlaveServiceConfig()
+    cfg.slave.servo_rt_priority, cfg.slave.servo_cpu = 0, -2
+    rows: list = []
+    servo = sv.Servo(
+        "slave",
+        sv.slave_layout(),
+        cfg,
+        4321,
+        functools.partial(make_half_rate_devices, str(tmp_path / "robot.txt")),
+        rows.extend,
+    )
+    try:
+        servo.wait_ready(60.0)
+        servo.go()
+        t_end = time.monotonic() + 0.5
+        seq = 0
+        while time.monotonic() < t_end or len(rows) < 50:
+            seq += 1
+            now = time.monotonic_ns()
+            servo.offer(MasterToSlave(seq, now, (0, 0, 0), (0, 0, 0), 0.0, False, 99), now)
+            time.sleep(0.002)
+        servo.stop()
+    finally:
+        servo.close()
+    i_fresh = len(SlaveTick.__dataclass_fields__) + 4 - 1  # p_s and x_sd are 3 values each
+    fresh = [v[i_fresh] for v, _ in rows]
+    assert len(fresh) >= 50 and all(type(f) is bool for f in fresh)
+    # read 1 is sample 0, read 2 sample 1, read 3 sample 1 again, ...
+    assert fresh == [True] + [i % 2 == 1 for i in range(1, len(fresh))]
+
+
 def run_slave_network(record: str) -> None:
     """The slave's network side (a subprocess): a master's messages every millisecond, the
     handle moving down; prints the servo's pid once the robot has followed."""
