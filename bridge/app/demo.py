@@ -703,6 +703,9 @@ def merge_summaries(
         "delay_ms": delay_ms,
         "output": None if out_dir is None else str(out_dir),
         "stable": m.get("stable"),
+        # what the verdict rests on (bridge.control.metrics.compute_metrics)
+        "osc_rms_N": m.get("osc_rms_N"),
+        "contact_losses": m.get("contact_losses"),
         "task_completed": m.get("task_completed"),
         "e_em": m.get("e_em"),
         "e_te": m.get("e_te"),
@@ -737,6 +740,8 @@ def merge_summaries(
         "slave_rate_hz": ss.get("loop", {}).get("rate_hz"),
         "slave_lateness_us_p99": ss.get("loop", {}).get("lateness_us_p99"),
         "slave_worst_second": _worst(ss.get("loop", {})),
+        # periods whose force reading repeated the sensor's last sample (not estimated on)
+        "slave_force_repeats": ss.get("force_repeats"),
         "rejected": ms["s2m"]["rejected_total"] + ss["m2s"]["rejected_total"],
         # the slave holding after the master has finished is the end of the run, not a fault
         "watchdog_events": ms["watchdog"]["events"]

@@ -54,7 +54,7 @@ def test_demo_with_the_slave_on_the_fri_and_netft_drivers(tmp_path):
     p = cli("demo", "--slave-config", str(SLAVE_FRI), "--json", "--out", str(tmp_path))
     assert p.returncode == 0, p.stderr + (tmp_path / "slave.log").read_text()[-2000:]
     s = json.loads(p.stdout)
-    assert s["stable"] is True
+    assert s["stable"] is True, p.stdout
     assert s["max_force_jump_N"] < 1e-9
     assert s["mean_force_window_N"] > 3.0  # the press reached and held about 4 N
     st = (tmp_path / "standins.log").read_text()
@@ -230,7 +230,7 @@ def test_demo_runs_while_ammt_standins_holds_the_default_ports(tmp_path):
     assert r["standins_alive"], log_path.read_text()
     assert r["rc"] == 0, r["stderr"] + (tmp_path / "demo" / "slave.log").read_text()[-2000:]
     s = json.loads(r["stdout"])
-    assert s["stable"] is True and s["mean_force_window_N"] > 3.0
+    assert s["stable"] is True and s["mean_force_window_N"] > 3.0, r["stdout"]
     # the running stand-ins saw no client of the demo's: their controller never got an answer
     default = log_path.read_text()
     assert "ready: FRI controller on 127.0.0.2:30200 sending to 127.0.0.1:30200" in default
