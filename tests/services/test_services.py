@@ -247,11 +247,13 @@ def test_link_delay_changes_at_run_time(pair_factory):
     before = d[d[:, 0] < t_change, 1]
     after = d[d[:, 0] > t_change + 200e6, 1]  # once the old in-flight messages are out
     assert len(before) > 500 and len(after) > 500
-    # never early (the shim holds every message its delay); late by the scheduling of the
-    # pump, the services and this subscriber on a loaded 2-core machine: up to 10 ms, as in
-    # scripts/netns_pair.py's checks (a full suite on two workers measured 5.45 ms there)
-    assert 19.5 < np.median(before) < 30.0
-    assert 79.5 < np.median(after) < 90.0  # the new delay, not the old nor a doubled one
+    # never early: the shim holds every message its delay
+    assert before.min() > 19.5 and after.min() > 79.5
+    # the new delay, not the old (+0 ms) nor both at once (+80 ms): the change of the
+    # medians, since the lateness added by the scheduling of the pump, the services and this
+    # subscriber is in both (a full suite on two workers measured 5.45 ms; a suite and a
+    # stand-ins demo next to it, 11.9 ms), within 10 ms
+    assert 50.0 < np.median(after) - np.median(before) < 70.0
     st = pair.status("master")
     assert st["link"]["delay_ms"] == 80.0
     pair.stop("master")
