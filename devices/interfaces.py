@@ -77,6 +77,12 @@ class HapticDevice(_Device):
 class Robot(_Device):
     """A position-controlled robot end effector (KUKA iiwa style, Cartesian)."""
 
+    def read_position(self) -> tuple[Vec3, int | None]:
+        """`position()` and which of the robot's measurements it is (the controller's
+        message counter), from the same measurement, as `ForceSensor.read_sample`; None
+        (the default) for a robot that cannot tell, whose every read is taken as new."""
+        return self.position(), None
+
     @abstractmethod
     def position(self) -> Vec3:
         """Measured end-effector position (m)."""
@@ -104,8 +110,8 @@ class ForceSensor(_Device):
     def read_sample(self) -> tuple[Vec3, int | None]:
         """`read()` and which of the sensor's samples it is (the sensor's own sequence
         number), from the same sample, so that a caller can tell a new sample from the last
-        one read again; the number is None (the default) when every read is a new
-        measurement (a simulated sensor)."""
+        one read again; the number is None (the default) for a sensor that cannot tell,
+        whose every read is then taken as new."""
         return self.read(), None
 
     @abstractmethod
@@ -114,9 +120,9 @@ class ForceSensor(_Device):
 
 
 class NewSample:
-    """Tells a force sensor's new sample from its last one read again: called with each
-    period's sample number (`ForceSensor.read_sample`), True when it moved on since the
-    previous call or is None (a sensor without numbers: every read is new)."""
+    """Tells a device's new measurement from its last one read again: called with each
+    period's number (`ForceSensor.read_sample`, `Robot.read_position`), True when it moved
+    on since the previous call or is None (a device without numbers: every read is new)."""
 
     __slots__ = ("_last",)
 

@@ -216,6 +216,9 @@ class SimSensorDriver(ForceSensor):
     def read(self) -> Vec3:
         return self.world.sensor.read()
 
+    def read_sample(self) -> tuple[Vec3, int]:
+        return self.world.sensor.read_sample()
+
     def bias(self) -> None:
         self.world.sensor.bias()
 

@@ -31,6 +31,8 @@ class SimForceSensor(ForceSensor):
         self.true: Vec3 = (0.0, 0.0, 0.0)
         self.sample: Vec3 = bias
         self.next_ns = 0
+        self.samples = 0
+        """Samples taken so far: `read_sample`'s number of the one held."""
         self._noise: list[list[float]] = []
         self._i = 0
         self.is_open = False
@@ -55,6 +57,7 @@ class SimForceSensor(ForceSensor):
         self.true = f_true
         if t_ns >= self.next_ns:
             self.next_ns = t_ns + self.period_ns
+            self.samples += 1
             nx, ny, nz = self._draw()
             fx, fy, fz = f_true
             bx, by, bz = self.bias_true
@@ -64,6 +67,11 @@ class SimForceSensor(ForceSensor):
         sx, sy, sz = self.sample
         zx, zy, zz = self.tare
         return (sx - zx, sy - zy, sz - zz)
+
+    def read_sample(self) -> tuple[Vec3, int]:
+        """`read()` and the number of the sample held (a reading between two samples
+        repeats the last one, as a real sensor slower than the loop does)."""
+        return self.read(), self.samples
 
     def bias(self) -> None:
         self.tare = self.sample
@@ -79,3 +87,4 @@ class IdealForceSensor(SimForceSensor):
 
     def measure(self, t_ns: int, f_true: Vec3) -> None:
         self.true = self.sample = f_true
+        self.samples += 1

@@ -39,9 +39,19 @@ class AdaptiveForceController:
         self.f_sd_prev = f_sd
         self.df_sd = 0.0
 
-    def step(self, dt: float, f_sd: float, f_e: float, x_s: float, x_contact: float) -> float:
-        """One control period: returns the new position command x_sd along the normal."""
-        k_fc = self.rls.step(x_contact - x_s, f_e)
+    def step(
+        self,
+        dt: float,
+        f_sd: float,
+        f_e: float,
+        x_s: float,
+        x_contact: float,
+        fresh: bool = True,
+    ) -> float:
+        """One control period: returns the new position command x_sd along the normal.
+        A repeated reading (`fresh` False) is controlled on but not estimated on: the
+        gain's RLS keeps its k."""
+        k_fc = self.rls.step(x_contact - x_s, f_e) if fresh else self.rls.k
         # d f_sd/dt through a first-order filter: f_sd arrives as a staircase of messages.
         raw = (f_sd - self.f_sd_prev) / dt
         self.f_sd_prev = f_sd

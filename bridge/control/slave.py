@@ -29,13 +29,17 @@ Previous MMT and direct reflection: the slave always tracks the delayed master p
 contact (f_e > f_sn, left at f_e < f_sn / 2) starts an RLS estimate whose value is sent
 k_rate_hz times a second with the contact position x_c.
 
-Both estimators take a period's (x_s, f_e) only when f_e is a new sample of the sensor's
-(`step`'s `f_fresh`). A sensor whose stream runs slower than the control loop, or stalls for
-a few periods, repeats its last reading while the robot moves on: each repeated reading
-pairs an old force with a new position, and on the proposed scheme's segments that pulls
-k_j down (a loaded 2-core machine running the FRI and Net F/T stand-ins repeated 63 % of
-the slave's readings; the median k_j was 0.46 of the object's local stiffness with them,
-1.03 without).
+The estimators (the segments, their anchor at contact, the previous MMT's RLS and the
+force controller's gain RLS) take a period's (x_s, f_e) only when both are new
+measurements (`step`'s `fresh`); control and contact detection use every reading. A sensor
+or robot whose stream runs slower than the control loop, or stalls for a few periods,
+repeats its last reading while the other moves on: an old force with a new position pulls
+the estimates down, a new force with an old position (a segment closing while x_s stands
+still) up. A loaded 2-core machine running the FRI and Net F/T stand-ins repeated about
+half of the slave's force readings; in 6 demos each, the median k_j was 0.40-0.80 of the
+object's local stiffness with them, 0.86-0.93 without; one demo that skipped only the
+repeated forces had a k_j of 22 kN/m (the object's is about 0.6 kN/m there) from a force
+that changed while the position stood still.
 """
 
 from __future__ import annotations
@@ -152,7 +156,7 @@ class SlaveController:
         self.p_cmd: Vec3 | None = None
         self.p_s: Vec3 = (0.0, 0.0, 0.0)
         self.f_e = 0.0
-        self.f_fresh = True
+        self.fresh = True
         """Whether the last `step`'s f_e was a new sample of the sensor's."""
         self.master: MasterToSlave | None = None
         self.t_last_ns: int | None = None
@@ -205,12 +209,12 @@ class SlaveController:
         p_s: Vec3,
         f_e: float,
         msg: MasterToSlave | None,
-        f_fresh: bool = True,
+        fresh: bool = True,
     ) -> Vec3:
         """Inputs: time, robot position, measured normal force f_e, the latest master
-        message (or None), and whether f_e is a new sample (False: the sensor's previous
-        reading again; the control uses it, the stiffness estimators skip it). Returns the
-        position command for the robot."""
+        message (or None), and whether p_s and f_e are both new measurements (False: one
+        of them is its device's previous reading again; the control uses them, the
+        estimators skip them). Returns the position command for the robot."""
         dt = self.dt if self.t_last_ns is None else (t_ns - self.t_last_ns) * 1e-9
         if not 0.0 < dt <= MAX_DT_PERIODS * self.dt:
             # a late or repeated tick: one nominal period, so a stall is never integrated
@@ -223,7 +227,7 @@ class SlaveController:
         self.t_last_ns = t_ns
         self._receive(msg)
         self.p_s, self.f_e = p_s, f_e
-        self.f_fresh = f_fresh
+        self.fresh = fresh
         x_s = self._along(p_s)
         master = self.master
         if self._resume:
@@ -260,7 +264,7 @@ class SlaveController:
                 self.f_rest = min(self.f_rest, f_e)
                 self.armed = f_e < 0.5 * p.f_sn or f_e > self.f_rest + p.f_sn
             elif not self.seg.active:
-                if f_e > p.f_sn:
+                if f_e > p.f_sn and self.fresh:  # the segments' anchor: a real sample
                     self.seg.start(x_s, f_e)
                     self.x_contact = x_s
                     self.episode += 1
@@ -268,7 +272,7 @@ class SlaveController:
             elif f_e < 0.5 * p.f_sn:
                 self.seg.stop()  # lost the contact before a stiffness was computed
             else:
-                k = self.seg.step(x_s, f_e) if self.f_fresh else None
+                k = self.seg.step(x_s, f_e) if self.fresh else None
                 if k is not None:
                     self._new_k(k)
                     self.mode = _HOLD_CONTACT
@@ -278,7 +282,7 @@ class SlaveController:
                     return p_s
             return master.x_m
         if mode is _HOLD_CONTACT:
-            k = self.seg.step(x_s, f_e) if self.f_fresh else None
+            k = self.seg.step(x_s, f_e) if self.fresh else None
             if k is not None:
                 self._new_k(k)
             if master.rendering and master.f_md >= f_e:
@@ -291,7 +295,7 @@ class SlaveController:
                 assert self.x_hold is not None  # set on entering HOLD_CONTACT
                 return self.x_hold
         if self.mode is _FORCE:
-            k = self.seg.step(x_s, f_e) if self.f_fresh else None
+            k = self.seg.step(x_s, f_e) if self.fresh else None
             if k is not None:
                 self._new_k(k)
             if master.scale < 1.0:
@@ -304,7 +308,7 @@ class SlaveController:
             f_sd = master.f_md if self.f_limit is None else self.f_limit.step(master.f_md, dt)
             servo = self.force_servo
             if servo is None:
-                x_n = self.fc.step(dt, f_sd, f_e, x_s, self.x_contact)
+                x_n = self.fc.step(dt, f_sd, f_e, x_s, self.x_contact, self.fresh)
             else:
                 x_n = servo(f_sd, master.x_m)
             return with_normal(self.n, master.x_m, x_n)
@@ -340,7 +344,7 @@ class SlaveController:
         elif f_e < 0.5 * p.f_sn:
             self.contact = False
         if self.contact:
-            if self.f_fresh:
+            if self.fresh:
                 self.k = self.rls.step(self.x_contact - x_s, f_e)
             if t_ns >= self.next_k_ns:
                 self.segment += 1

@@ -76,9 +76,11 @@ class SlaveTick(_Record):
     `f_e`, the message taken (`taken_seq`, `taken_boot`; -1 when none), and whether the
     robot was `holding` because the master was silent. Outputs: the position command
     `x_sd`, the slave `mode`, the stiffness `k` and its `segment`. `f_e_true` is the
-    noise-free contact force where a simulator knows it (NaN on hardware). `f_fresh`
-    (input): whether `f_e` was a new sample of the sensor's (False: its previous reading
-    again, which the stiffness estimators skip; always True in the simulator)."""
+    noise-free contact force where a simulator knows it (NaN on hardware). `fresh`
+    (input): whether `p_s` and `f_e` were both new measurements (False: one of them was
+    its device's previous reading again, which the estimators skip;
+    `Robot.read_position` and `ForceSensor.read_sample` number them, the simulator's
+    sensor too)."""
 
     t_ns: int
     p_s: Vec3
@@ -91,7 +93,7 @@ class SlaveTick(_Record):
     k: float
     segment: int
     f_e_true: float
-    f_fresh: bool = True
+    fresh: bool = True
 
 
 class MasterStation:
@@ -252,11 +254,11 @@ class SlaveStation:
         msg: MasterToSlave | None,
         master_silent: bool = False,
         arrival_ns: int | None = None,
-        f_fresh: bool = True,
+        fresh: bool = True,
     ) -> Vec3:
         """The period's work without its record object (the simulator; as
         `MasterStation.step`); returns the position command x_sd. `tick` is this plus
-        `record`; `arrival_ns` as in `MasterStation.step`; `f_fresh` as in
+        `record`; `arrival_ns` as in `MasterStation.step`; `fresh` as in
         `SlaveController.step`."""
         c = self.ctrl
         if msg is not None:
@@ -266,7 +268,7 @@ class SlaveStation:
             c.observe(t_ns, p_s, f_e)
             x_sd = p_s
         else:
-            x_sd = c.step(t_ns, p_s, f_e, msg, f_fresh)
+            x_sd = c.step(t_ns, p_s, f_e, msg, fresh)
         self.holding = master_silent
         if self.ticks % self.send_every == 0:
             out = self.sent = c.message(t_ns)
@@ -285,11 +287,11 @@ class SlaveStation:
         master_silent: bool = False,
         f_e_true: float = math.nan,
         arrival_ns: int | None = None,
-        f_fresh: bool = True,
+        fresh: bool = True,
     ) -> SlaveTick:
         """One period (`step`) and its record."""
-        x_sd = self.step(t_ns, p_s, f_e, msg, master_silent, arrival_ns, f_fresh)
-        return self.record(SlaveTick, t_ns, p_s, f_e, msg, x_sd, master_silent, f_e_true, f_fresh)
+        x_sd = self.step(t_ns, p_s, f_e, msg, master_silent, arrival_ns, fresh)
+        return self.record(SlaveTick, t_ns, p_s, f_e, msg, x_sd, master_silent, f_e_true, fresh)
 
     def record(
         self,
@@ -301,7 +303,7 @@ class SlaveStation:
         x_sd: Vec3,
         master_silent: bool = False,
         f_e_true: float = math.nan,
-        f_fresh: bool = True,
+        fresh: bool = True,
     ) -> R:
         """The record of the period `step` just ran (its inputs, and the `x_sd` it
         returned), as `make` of the `SlaveTick` fields in order; as
@@ -319,7 +321,7 @@ class SlaveStation:
             c.k,
             c.segment,
             f_e_true,
-            f_fresh,
+            fresh,
         )
 
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import functools
 import keyword
 import struct
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from itertools import chain
 from typing import Any
 
@@ -112,9 +112,13 @@ def encode_rows(fields: Fields, rows: Sequence[Sequence[Any]]) -> bytes:
     return encode_packed(fields, flat)
 
 
-def decode_batch(fields: Fields, data: bytes) -> dict[str, np.ndarray]:
+def decode_batch(
+    fields: Fields, data: bytes, defaults: Mapping[str, Any] | None = None
+) -> dict[str, np.ndarray]:
     """A batch's columns as arrays: int64, float64, bool, and (n, 3) float64 for vec3.
-    Raises `ColumnsError` when the message does not match `fields`."""
+    A column the batch lacks is filled with its value in `defaults` (a field added to the
+    record after the log was written); `ColumnsError` when there is none, or the message
+    does not match `fields` otherwise."""
     try:
         obj = msgpack.unpackb(data, raw=False)
         version, n, cols = obj["version"], obj["rows"], obj["columns"]
@@ -125,9 +129,15 @@ def decode_batch(fields: Fields, data: bytes) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for name, kind in fields:
         raw = cols.get(name)
-        if raw is None:
-            raise ColumnsError(f"tick batch has no column {name!r}")
         width = 3 if kind == "vec3" else 1
+        if raw is None:
+            if defaults is None or name not in defaults:
+                raise ColumnsError(f"tick batch has no column {name!r}")
+            shape = (n, 3) if kind == "vec3" else (n,)
+            out[name] = np.full(
+                shape, defaults[name], dtype=bool if kind == "bool" else _DTYPE[kind]
+            )
+            continue
         a = np.frombuffer(raw, dtype=_DTYPE[kind])
         if a.size != n * width:
             raise ColumnsError(f"column {name!r}: {a.size} values for {n} rows")
@@ -139,10 +149,18 @@ def decode_batch(fields: Fields, data: bytes) -> dict[str, np.ndarray]:
     return out
 
 
-def decode_row_message(fields: Fields, data: bytes) -> dict[str, np.ndarray]:
-    """One record of the old layout (a msgpack array) as columns of one row."""
+def decode_row_message(
+    fields: Fields, data: bytes, defaults: Mapping[str, Any] | None = None
+) -> dict[str, np.ndarray]:
+    """One record of the old layout (a msgpack array) as columns of one row; trailing
+    fields it lacks take their value in `defaults` (as in `decode_batch`)."""
     vals = msgpack.unpackb(data)
-    if not isinstance(vals, list) or len(vals) != len(fields):
+    if not isinstance(vals, list):
+        raise ColumnsError(f"tick record is a {type(vals).__name__}, not an array")
+    missing = [name for name, _ in fields[len(vals) :]]
+    if defaults is not None and missing and all(m in defaults for m in missing):
+        vals = vals + [defaults[m] for m in missing]
+    if len(vals) != len(fields):
         raise ColumnsError(f"tick record of {len(vals)} values, expected {len(fields)}")
     return {
         name: np.array([v], dtype=_DTYPE[kind] if kind != "bool" else bool).reshape(
@@ -157,11 +175,17 @@ def is_batch_channel(metadata: dict[str, str]) -> bool:
     return metadata.get("layout") == LAYOUT
 
 
-def decode_message(fields: Fields, metadata: dict[str, str], data: bytes) -> dict[str, np.ndarray]:
-    """The columns of one tick message of either layout (by its channel's metadata)."""
+def decode_message(
+    fields: Fields,
+    metadata: dict[str, str],
+    data: bytes,
+    defaults: Mapping[str, Any] | None = None,
+) -> dict[str, np.ndarray]:
+    """The columns of one tick message of either layout (by its channel's metadata);
+    `defaults` as in `decode_batch`."""
     if is_batch_channel(metadata):
-        return decode_batch(fields, data)
-    return decode_row_message(fields, data)
+        return decode_batch(fields, data, defaults)
+    return decode_row_message(fields, data, defaults)
 
 
 def concat(fields: Fields, parts: Iterable[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:

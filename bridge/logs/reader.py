@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge.logs.columns import concat, decode_message, rows
-from bridge.logs.session import TICKS
+from bridge.logs.session import TICK_DEFAULTS, TICKS
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -228,11 +228,12 @@ def tick_columns(msgs: list[LogMessage], topic: str) -> dict[str, np.ndarray]:
     """Every tick record of `topic` (/master/tick, /slave/tick) as column arrays, in
     record order: int64, float64 and bool arrays, (n, 3) float64 for vec3 fields. Reads
     both layouts: columnar batches (`bridge.logs.columns`) and the old one message per
-    record. Raises `ColumnsError` for a batch that does not decode."""
-    fields = TICKS[topic]
+    record; a field the log predates has its default (`TICK_DEFAULTS`). Raises
+    `ColumnsError` for a batch that does not decode."""
+    fields, defaults = TICKS[topic], TICK_DEFAULTS[topic]
     return concat(
         fields,
-        (decode_message(fields, m.metadata, m.data) for m in msgs if m.topic == topic),
+        (decode_message(fields, m.metadata, m.data, defaults) for m in msgs if m.topic == topic),
     )
 
 

@@ -182,8 +182,7 @@ def resim(path: str | Path) -> dict[str, Any]:
                     master_silent=tk["holding"],
                     f_e_true=tk["f_e_true"],
                     arrival_ns=arrival,
-                    # logs before f_fresh took every reading as a new sample
-                    f_fresh=tk.get("f_fresh", True),
+                    fresh=tk["fresh"],  # True in logs older than the field
                 )
             for name in outputs:
                 note(name, _diff(getattr(rec, name), tk[name]), t)

@@ -62,6 +62,18 @@ def record_fields(cls: type) -> tuple[tuple[str, str], ...]:
 
 TICKS = {topic: record_fields(cls) for topic, cls in TICK_RECORDS.items()}
 """Each tick channel's fields, from `bridge.control.station`'s records."""
+
+
+def record_defaults(cls: type) -> dict[str, Any]:
+    """The fields of a tick record dataclass that have a default: fields added after older
+    logs were written, which reading such a log fills in with the default."""
+    return {
+        f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING
+    }
+
+
+TICK_DEFAULTS = {topic: record_defaults(cls) for topic, cls in TICK_RECORDS.items()}
+"""Each tick channel's fields with a default (`record_defaults`)."""
 assert all(f[0] == ("t_ns", "int") for f in TICKS.values()), "t_ns first: batch times use it"
 
 

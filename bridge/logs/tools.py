@@ -18,7 +18,7 @@ from bridge.logs.columns import (
     row_tuples,
 )
 from bridge.logs.reader import NotMcapError, read_log, scan_log
-from bridge.logs.session import TICKS, WIRE_TOPICS, clock_schema, tick_schema
+from bridge.logs.session import TICK_DEFAULTS, TICKS, WIRE_TOPICS, clock_schema, tick_schema
 from bridge.logs.writer import ChannelSpec, Recorder
 from bridge.wire.messages import SCHEMA_VERSION, recorded_version
 
@@ -58,7 +58,7 @@ def info(path: str | Path) -> dict:
         per[key].append(rec.log_time)
         if ch.topic in TICKS and is_batch_channel(md):
             try:
-                n = len(decode_batch(TICKS[ch.topic], rec.data)["t_ns"])
+                n = len(decode_batch(TICKS[ch.topic], rec.data, TICK_DEFAULTS[ch.topic])["t_ns"])
             except ColumnsError:
                 n = 0
             rows[key].append((rec.log_time, rec.publish_time, n))
@@ -258,7 +258,7 @@ def export_foxglove(path: str | Path, out: str | Path) -> dict:
                 chans[key] = rec.channel(
                     ChannelSpec(topic, title, _object_schema(title, fields), encoding="json")
                 )
-            cols = decode_message(fields, m.metadata, m.data)
+            cols = decode_message(fields, m.metadata, m.data, TICK_DEFAULTS[m.topic])
             t_ns = cols["t_ns"]
             if not len(t_ns):
                 continue

@@ -1090,7 +1090,7 @@ def slave_layout() -> Layout:
         # stale, t0_ns, ticks, overruns, dropped
         "qddqqqqqqqdqqqqq",
         # the SlaveTick (t_ns p_s f_e taken_seq taken_boot holding x_sd mode k segment
-        # f_e_true f_fresh), then lateness overruns sent_seq
+        # f_e_true fresh), then lateness overruns sent_seq
         "q3ddqq?3dqdqd?" + "qqq",
     )
 
@@ -1180,7 +1180,7 @@ class SlaveServo(_ServoRole):
         exit_ns = wd.timeout_ns + wd.ramp_ns + EXIT_GRACE_NS
         push, wake = ch.ring.push, self.wake_fd
         net = _NetworkView(self, "holding position")
-        new_sample = NewSample()
+        new_position, new_force = NewSample(), NewSample()
         t_extras = 0
         i = 0
         t0 = None
@@ -1198,15 +1198,16 @@ class SlaveServo(_ServoRole):
                 return why
             wd.step(now, None if net.parent_gone else net.last_arrival)
             was_holding = st.holding
-            f, sample = sensor.read_sample()
+            p_s, p_number = robot.read_position()
+            f, f_number = sensor.read_sample()
             tk = st.tick(
                 now,
-                robot.position(),
+                p_s,
                 along(n, f),
                 msg,
                 master_silent=wd.tripped,
                 arrival_ns=arrival or None,
-                f_fresh=new_sample(sample),
+                fresh=new_position(p_number) & new_force(f_number),  # &: both see each period
             )
             if tk.holding:
                 if not was_holding:
@@ -1228,7 +1229,7 @@ class SlaveServo(_ServoRole):
                     tk.k,
                     tk.segment,
                     tk.f_e_true,
-                    tk.f_fresh,
+                    tk.fresh,
                     loop.lateness_ns[-1],
                     loop.overruns,
                     out.seq if out is not None else 0,

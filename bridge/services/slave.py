@@ -71,9 +71,9 @@ class SlaveService(ServiceBase):
         self._servo_status: tuple | None = None
         self._rows_seen = 0
         self._was_holding = False
-        self.force_repeats = 0
-        """Periods whose force reading was the sensor's previous sample again (the
-        stiffness estimators skipped them: `SlaveController.step`'s f_fresh)."""
+        self.repeated_samples = 0
+        """Periods whose position or force reading was its device's previous one again
+        (the estimators skipped them: `SlaveController.step`'s fresh)."""
 
     def status(self, full: bool = False) -> dict:
         c = self.ctrl
@@ -86,7 +86,7 @@ class SlaveService(ServiceBase):
                 "episode": c.episode,
                 "holding": self.station.holding,
                 "telemetry_sent": self.telemetry_sent,
-                "force_repeats": self.force_repeats,
+                "repeated_samples": self.repeated_samples,
                 "t0_ns": self.t0_ns,
                 "pair_refused": dict(self.pairing.refused) if self.pairing else {},
                 "isolation": self.cfg.slave.isolation,
@@ -319,7 +319,7 @@ class SlaveService(ServiceBase):
                     self._silent_since = None
                 log.info("master is back")
             self._was_holding = tk.holding
-            self.force_repeats += not tk.f_fresh
+            self.repeated_samples += not tk.fresh
             if self._rows_seen % self._tele_every == 0 and ep is not None:
                 self._telemetry(t, tk)
             self.rows.append(
@@ -398,7 +398,7 @@ class SlaveService(ServiceBase):
         slog = self.slog
         if slog is not None:
             slog.rec.metadata("link", ep.pump.settings.as_dict())
-        new_sample = NewSample()
+        new_position, new_force = NewSample(), NewSample()
         i = 0
         t0 = None
         self.state = "running"
@@ -423,17 +423,18 @@ class SlaveService(ServiceBase):
             msg = inbox.take()
             wd.step(now, inbox.last_arrival_ns)
             was_holding = st.holding
-            f, sample = sensor.read_sample()
+            p_s, p_number = robot.read_position()
+            f, f_number = sensor.read_sample()
             tk = st.tick(
                 now,
-                robot.position(),
+                p_s,
                 along(n, f),
                 msg,
                 master_silent=wd.tripped,
                 arrival_ns=inbox.taken_arrival_ns,
-                f_fresh=new_sample(sample),
+                fresh=new_position(p_number) & new_force(f_number),  # &: both see each period
             )
-            self.force_repeats += not tk.f_fresh
+            self.repeated_samples += not tk.fresh
             if tk.holding:
                 if not was_holding:
                     self._silent_since = now

@@ -29,6 +29,7 @@ from bridge.control.tasks import TASKS, Phase
 from bridge.wire.link import LinkSettings, LinkShim
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, newest
 from bridge.wire.units import MASTER_RATE_HZ, NS_PER_S, SLAVE_RATE_HZ
+from devices.interfaces import NewSample
 from sim_backends.drivers import (
     SLAVES,
     SimHapticStation,
@@ -345,6 +346,7 @@ def simulate(
     # bound once: the master's body runs these every tick
     poll, master_step, set_force = station.poll, master_st.step, dev.set_force
     s2m_due = _due_ns(s2m)
+    new_force = NewSample()
 
     rows: list[tuple] = []
     # past the end when nobody listens: one integer comparison a tick either way
@@ -360,8 +362,10 @@ def simulate(
             due_s = m2s.pop_due(t_slave)
             msg_s = newest(due_s) if due_s else None
             f_e_true = x_of(world.sensor.true)
-            p_s, f_n = bot.p, x_of(sensor.read())
-            x_sd = slave_st.step(t_slave, p_s, f_n, msg_s)
+            f, f_number = sensor.read_sample()
+            # the simulated robot's position is new at every step
+            p_s, f_n, fresh = bot.p, x_of(f), new_force(f_number)
+            x_sd = slave_st.step(t_slave, p_s, f_n, msg_s, fresh=fresh)
             robot.command(x_sd)
             out_s = slave_st.sent
             if out_s is not None:
@@ -372,7 +376,9 @@ def simulate(
                     log_s.rx_msg("/m2s/state", t_slave, m_s)
                 if out_s is not None:
                     log_s.tx_msg("/s2m/state", t_slave, out_s)
-                slave_st.record(row_s, t_slave, p_s, f_n, msg_s, x_sd, f_e_true=f_e_true)
+                slave_st.record(
+                    row_s, t_slave, p_s, f_n, msg_s, x_sd, f_e_true=f_e_true, fresh=fresh
+                )
             t_slave += dt_s_ns
             continue
         if t_master >= next_report_ns:

@@ -312,6 +312,16 @@ class FRIRobot(Robot):
             p = p_meas - self.origin
         return (float(p[0]), float(p[1]), float(p[2]))
 
+    def read_position(self) -> tuple[Vec3, int]:
+        """`position()` and the controller's sequence counter of the monitoring message it
+        was measured in: the same number as at the last call when none has arrived since."""
+        with self._lock:
+            _, p_meas = self._need()
+            p = p_meas - self.origin
+            seq = self._last_seq
+        assert seq is not None  # set with the first measurement
+        return (float(p[0]), float(p[1]), float(p[2])), seq
+
     def velocity(self) -> Vec3:
         """Tool velocity (m/s): the measured position differentiated between controller
         timestamps, low-passed with `velocity_tau_s`."""

@@ -75,13 +75,14 @@ def run(
     limits: SafetyLimits | None = None,
     sample_every: int = 1,
     flag_repeats: bool = True,
+    position_every: int = 1,
 ) -> tuple[list[Row], MasterController, SlaveController]:
     """The pair in lockstep over `path` (master positions, one per period). `scale_at(i)`:
     the master watchdog's scale in period i; `k_env_at(i)`: the object's stiffness then
     (default `k_env` throughout); `limits`: the slave's receive-side limits (none: the paper's
     law unguarded); `sample_every`: the force sensor takes a new sample every this many
-    periods and repeats it in between, which the slave is told (`f_fresh`) when
-    `flag_repeats`."""
+    periods and repeats it in between, and the robot's measured position every
+    `position_every` periods, which the slave is told (`fresh`) when `flag_repeats`."""
     master = MasterController(params, DT)
     slave = SlaveController(params, DT)
     if limits is not None:
@@ -90,15 +91,19 @@ def run(
     s2m: SlaveToMaster | None = None
     rows: list[Row] = []
     f_e = 0.0
+    x_meas = x_s
     for i, x_m in enumerate(path):
         t = i * DT_NS
         s2m_in = s2m
         master.step((0.0, 0.0, x_m), (0.0, 0.0, 0.0), s2m_in)
         m2s = master.message(t, scale_at(i))
-        new = i % sample_every == 0
-        if new:
+        new_f, new_x = i % sample_every == 0, i % position_every == 0
+        if new_f:
             f_e = max(0.0, -(k_env if k_env_at is None else k_env_at(i)) * x_s)
-        cmd = slave.step(t, (0.0, 0.0, x_s), f_e, m2s, new or not flag_repeats)[2]
+        if new_x:
+            x_meas = x_s
+        fresh = (new_f and new_x) or not flag_repeats
+        cmd = slave.step(t, (0.0, 0.0, x_meas), f_e, m2s, fresh)[2]
         s2m = slave.message(t)
         rows.append(
             Row(
@@ -610,7 +615,58 @@ def test_adaptive_estimator_skips_a_repeated_force_sample(sample_every):
     fooled, _, _ = run(
         ControlParams(), path, lag_s=0.02, sample_every=sample_every, flag_repeats=False
     )
-    assert all(k / 300.0 < 0.99 for k in segment_ks(fooled))
+    ks = segment_ks(fooled)
+    assert len(ks) >= 5 and all(k / 300.0 < 0.99 for k in ks)
+
+
+@pytest.mark.parametrize("position_every", [2, 3, 5])
+def test_adaptive_estimator_skips_a_repeated_position(position_every):
+    """The other way round: the robot's position reading repeats while the force moves on
+    (FRI messages late or lost). Told, every k_j is the object's; fed as samples, a force
+    that changed while the position stood still pushes the estimates up."""
+    path = press_and_hold(1.0)
+    told, _, _ = run(ControlParams(), path, lag_s=0.02, position_every=position_every)
+    ks = segment_ks(told)
+    assert len(ks) >= 5 and max(abs(k / 300.0 - 1.0) for k in ks) < 1e-9
+    fooled, _, _ = run(
+        ControlParams(), path, lag_s=0.02, position_every=position_every, flag_repeats=False
+    )
+    ks = segment_ks(fooled)
+    assert len(ks) >= 5 and max(k / 300.0 for k in ks) > 1.01
+
+
+@pytest.mark.parametrize("sample_every", [2, 3])
+def test_adaptive_press_from_resting_contact_anchors_on_a_new_sample(sample_every):
+    """A new press from a resting contact arms on one period and starts its segments on the
+    next: when that one repeats the sensor's sample, the anchor waits for a new one (an old
+    force with the new position would bias the press's first k_j)."""
+    p = ControlParams()
+    rest = -0.75 * p.f_sn / 300.0  # resting at f_e = 0.075 N, as in the test above
+    rows, _, slave = run(p, rest_and_press_again(rest), lag_s=0.03, sample_every=sample_every)
+    assert slave.episode == 2
+    ks = segment_ks(rows)
+    assert len(ks) >= 10 and max(abs(k / 300.0 - 1.0) for k in ks) < 1e-9
+
+
+def test_mmt_rls_takes_only_the_new_samples():
+    """The previous MMT's RLS estimate is updated on new samples only: the same as an RLS
+    fed the contact's new samples alone."""
+    from bridge.control.estimators import ForgettingRLS
+
+    p = ControlParams(scheme=Scheme.MMT)
+    rows, _, slave = run(p, press_and_hold(0.5), lag_s=0.02, sample_every=3)
+    rls = ForgettingRLS(p.mmt_k0, p.mmt_rls_lambda, p0=p.mmt_rls_p0, k_min=p.k_min, k_max=p.k_max)
+    x_c = None
+    for r in rows:
+        if x_c is None and r.f_e > p.f_sn:
+            x_c = r.x_s
+        if x_c is not None and r.i % 3 == 0:
+            rls.step(x_c - r.x_s, r.f_e)
+    assert x_c is not None and slave.contact and slave.k == rls.k
+    fooled, _, fooled_slave = run(
+        p, press_and_hold(0.5), lag_s=0.02, sample_every=3, flag_repeats=False
+    )
+    assert fooled_slave.k != rls.k
 
 
 @pytest.mark.parametrize("scheme", [Scheme.ADAPTIVE, Scheme.MMT])

@@ -26,6 +26,7 @@ import types
 
 import numpy as np
 import pytest
+from readings import settled_number
 
 import devices.fri.driver as fri_driver
 from devices.fri.driver import FRIRobot
@@ -45,7 +46,7 @@ from devices.fri.protocol import (
     encode_command,
     encode_monitoring,
 )
-from devices.interfaces import DeviceError
+from devices.interfaces import DeviceError, NewSample
 from sim_backends.standins.fri import CONTROLLER_LOOPBACK, LOOPBACK, SimKukaController
 
 S = SessionState
@@ -626,6 +627,22 @@ def test_walks_every_session_state(period_ms):
             assert (on, reason) == (True, None)
         else:
             assert (on, reason) == (False, f"session state {state}")
+
+
+def test_read_position_numbers_each_measurement_and_repeats_the_number_of_a_repeat():
+    """`read_position()` gives the controller's sequence counter of the message the
+    position was measured in: it moves on with the stream and stands still while no message
+    arrives (every one lost), which tells the slave a repeated reading from a new one."""
+    with pair(1, active()) as (sim, robot):
+        p, n0 = robot.read_position()
+        assert p == robot.position()
+        assert wait_until(lambda: robot.read_position()[1] != n0)
+        sim.drop_every(1)  # every message lost on the way
+        n1 = settled_number(lambda: robot.read_position()[1])
+        new = NewSample()
+        assert new(n1) and not new(robot.read_position()[1])
+        sim.drop_every(0)
+        assert wait_until(lambda: new(robot.read_position()[1]))
 
 
 def test_dropped_packets_are_counted_and_lower_the_quality():

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from readings import settled_number
 
 from devices.fri.kinematics import HOME, IiwaKinematics
 from devices.interfaces import DeviceError, FlangePoseSource, ForceSensor, NewSample
@@ -160,15 +161,15 @@ def test_read_sample_numbers_each_sample_and_repeats_the_number_of_a_repeat(sim)
     rate a record) and stands still while nothing arrives, which is what tells the slave a
     repeated reading from a new one (`NewSample`)."""
     sim.force_fn = Value((0.0, 0.0, 2.0))
-    with NetFTSensor(LOCAL, sim.port, bias_on_open=False, timeout_s=2.0) as s:
+    with NetFTSensor(LOCAL, sim.port, bias_on_open=False, timeout_s=30.0) as s:
         f, n0 = s.read_sample()
         assert close_to(f, (0.0, 0.0, 2.0), 1e-6) and f == s.read()
         assert wait_until(lambda: s.read_sample()[1] > n0)
-        new = NewSample()
         sim.stall()
-        time.sleep(0.05)  # what was in flight has arrived
-        _, n1 = s.read_sample()
-        assert new(n1) and not new(s.read_sample()[1]) and not new(n1)
+        n1 = settled_number(lambda: s.read_sample()[1])
+        new = NewSample()
+        assert new(n1)  # a first number is new
+        assert not new(s.read_sample()[1]) and not new(s.read_sample()[1])
         sim.resume()
         assert wait_until(lambda: new(s.read_sample()[1]))
 

@@ -69,7 +69,7 @@ def slave_tick(i: int) -> SlaveTick:
         k=2.5e4,
         segment=i // 10,
         f_e_true=math.nan,
-        f_fresh=i % 3 != 1,
+        fresh=i % 3 != 1,
     )
 
 
@@ -132,7 +132,7 @@ def test_a_record_and_its_values_pack_to_the_same_row_as_row_struct(tmp_path):
     tk = slave_tick(3)
     expected = row_struct(fields).pack(
         tk.t_ns, *tk.p_s, tk.f_e, tk.taken_seq, tk.taken_boot, tk.holding, *tk.x_sd, tk.mode,
-        tk.k, tk.segment, tk.f_e_true, tk.f_fresh,
+        tk.k, tk.segment, tk.f_e_true, tk.fresh,
     )  # fmt: skip
     rec = Recorder(tmp_path / "rows.mcap", clock_offset_ns=0, threaded=False)
     slog = SessionLog(rec, "slave")

@@ -120,7 +120,7 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
             cols["f_m"][big[0]] += 1e-6  # one tick's recorded output, in one batch
         return bool(len(big))
 
-    rewrite_tick_batches(sim_log, bad, "/master/tick", nudge_f_m)
+    rewrite_tick_batches(sim_log, bad, "/master/tick", edit_columns("/master/tick", nudge_f_m))
     r = cli("replay", "--resim", str(bad), "--json")
     assert r.returncode == 1
     d = json.loads(r.stdout)
@@ -129,14 +129,11 @@ def test_sim_log_resim_is_bit_identical_and_detects_tampering(sim_log, tmp_path)
     )
 
 
-def rewrite_tick_batches(src: Path, dst: Path, topic: str, edit) -> None:
-    """`src` copied to `dst` with `topic`'s tick batches edited: `edit(columns)` changes the
-    decoded columns in place and says whether it changed something; batches after the first
-    changed one are copied as they are."""
+def rewrite_tick_batches(src: Path, dst: Path, topic: str, edit, every: bool = False) -> None:
+    """`src` copied to `dst` with `topic`'s tick batches edited: `edit(data)` returns a
+    batch's new bytes, or None to leave it; only the first batch it changes, or every one
+    with `every`."""
     from mcap.writer import Writer
-
-    from bridge.logs.columns import decode_batch, encode_rows, row_tuples
-    from bridge.logs.session import TICKS
 
     _, meta, _ = read_log(src)
     with open(src, "rb") as fin, open(dst, "wb") as fout:
@@ -155,37 +152,90 @@ def rewrite_tick_batches(src: Path, dst: Path, topic: str, edit) -> None:
         }
         for name, data in meta.items():
             w.add_metadata(name, data)
-        fields = TICKS[topic]
         done = False
         for _, ch, m in reader.iter_messages():
             data = m.data
-            if ch.topic == topic and not done:
-                cols = {k: v.copy() for k, v in decode_batch(fields, data).items()}
-                if edit(cols):
-                    data = encode_rows(fields, list(row_tuples(fields, cols)))
-                    done = True
+            if ch.topic == topic and (every or not done):
+                new = edit(data)
+                if new is not None:
+                    data, done = new, True
             w.add_message(cids[ch.id], m.log_time, data, m.publish_time, m.sequence)
         w.finish()
 
 
+def edit_columns(topic: str, change):
+    """An `edit` for `rewrite_tick_batches`: `change(columns)` alters the decoded columns
+    in place and says whether it changed something."""
+    from bridge.logs.columns import decode_batch, encode_rows, row_tuples
+    from bridge.logs.session import TICKS
+
+    fields = TICKS[topic]
+
+    def edit(data: bytes) -> bytes | None:
+        cols = {k: v.copy() for k, v in decode_batch(fields, data).items()}
+        return encode_rows(fields, list(row_tuples(fields, cols))) if change(cols) else None
+
+    return edit
+
+
 def test_resim_takes_each_slave_tick_s_force_freshness_from_the_log(sim_log, tmp_path):
-    """`f_fresh` is an input: the simulator's samples are all new; a log that says the
+    """`fresh` is an input: the simulator's samples are all new; a log that says the
     contact's samples were repeats re-runs to other stiffness estimates (the estimator skips
     them), so re-simulation reads the flag from the log and does not assume it."""
     flagged = tmp_path / "repeats.mcap"
 
     def contact_samples_repeated(cols) -> bool:
         touching = np.flatnonzero(cols["f_e"] > 0.5)
-        cols["f_fresh"][touching[::2]] = False
+        cols["fresh"][touching[::2]] = False
         return bool(len(touching))
 
-    rewrite_tick_batches(sim_log, flagged, "/slave/tick", contact_samples_repeated)
+    rewrite_tick_batches(
+        sim_log, flagged, "/slave/tick", edit_columns("/slave/tick", contact_samples_repeated)
+    )
     r = cli("replay", "--resim", str(flagged), "--json")
     assert r.returncode == 1, r.stdout + r.stderr
     d = json.loads(r.stdout)
     assert d["roles"]["master"]["identical"]  # only the slave's inputs changed
     slave = d["roles"]["slave"]
     assert not slave["identical"] and slave["max_diff"]["k"] > 0
+
+
+def test_a_log_from_before_fresh_reads_with_every_sample_new(sim_log, tmp_path):
+    """A log written before SlaveTick had `fresh` (its batches have no such column):
+    the readers fill in the field's default, so it re-simulates bit for bit, `log info`
+    counts its records and `log export` writes them."""
+    import msgpack
+
+    old = tmp_path / "before-fresh.mcap"
+
+    def drop_fresh(data: bytes) -> bytes:
+        obj = msgpack.unpackb(data, raw=False)
+        del obj["columns"]["fresh"]
+        return msgpack.packb(obj)
+
+    rewrite_tick_batches(sim_log, old, "/slave/tick", drop_fresh, every=True)
+    from bridge.logs.columns import ColumnsError, decode_batch
+    from bridge.logs.session import TICKS
+
+    with open(old, "rb") as fh:  # the column is really gone
+        batch = next(m.data for _, ch, m in make_reader(fh).iter_messages(topics=["/slave/tick"]))
+    with pytest.raises(ColumnsError, match="no column 'fresh'"):
+        decode_batch(TICKS["/slave/tick"], batch)
+    r = cli("replay", "--resim", str(old), "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    d = json.loads(r.stdout)
+    assert d["identical"] and d["roles"]["slave"]["ticks"] > 1000
+    info = cli("log", "info", str(sim_log))
+    info_old = cli("log", "info", str(old))
+    assert info_old.returncode == 0 and info_old.stdout.replace(str(old), "") == (
+        info.stdout.replace(str(sim_log), "")
+    )
+    out = tmp_path / "export.mcap"
+    r = cli("log", "export", str(old), "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    exported, _, _ = read_log(out)
+    rows = [m for m in exported if m.topic == "/slave/tick"]
+    assert rows and all(json.loads(m.data)["fresh"] is True for m in rows[:50])
 
 
 def test_replay_reproduces_recorded_timing_and_rate(sim_log, tmp_path):

@@ -481,9 +481,27 @@ def make_half_rate_devices(record: str) -> tuple[RecordingRobot, HalfRateForce]:
     return RecordingRobot(record), HalfRateForce()
 
 
+def test_the_slave_ring_row_is_a_slave_tick_then_the_loop_s_figures():
+    """The servo's ring row format is written by hand: it must hold the /slave/tick
+    record's values in their order and types, then lateness, overruns and the sent seq."""
+    import struct
+
+    from bridge.control.station import SlaveTick
+    from bridge.logs.columns import row_struct
+    from bridge.logs.session import TICKS
+
+    tk = SlaveTick(1, (2.0, 3.0, 4.0), 5.0, 6, 7, True, (8.0, 9.0, 10.0), 11, 12.0, 13, 14.0, False)
+    flat = (tk.t_ns, *tk.p_s, tk.f_e, tk.taken_seq, tk.taken_boot, tk.holding, *tk.x_sd,
+            tk.mode, tk.k, tk.segment, tk.f_e_true, tk.fresh)  # fmt: skip
+    fmt = sv.slave_layout().row_fmt
+    assert fmt.endswith("qqq")
+    got = struct.Struct("<" + fmt[:-3]).unpack(row_struct(TICKS["/slave/tick"]).pack(*flat))
+    assert got == flat and [type(v) for v in got] == [type(v) for v in flat]
+
+
 def test_the_slave_servo_tells_the_station_which_force_readings_are_repeats(tmp_path):
     """The servo reads the sensor's sample numbers (`ForceSensor.read_sample`) and ticks the
-    station with `f_fresh`: from a sensor at half its rate, every other reading is a
+    station with `fresh`: from a sensor at half its rate, every other reading is a
     repeat, in its rows (the log's /slave/tick) as the station took them."""
     import functools
 
@@ -505,7 +523,7 @@ def test_the_slave_servo_tells_the_station_which_force_readings_are_repeats(tmp_
         servo.go()
         t_end = time.monotonic() + 0.5
         seq = 0
-        while time.monotonic() < t_end or len(rows) < 50:
+        while time.monotonic() < t_end or (len(rows) < 50 and time.monotonic() < t_end + 30):
             seq += 1
             now = time.monotonic_ns()
             servo.offer(MasterToSlave(seq, now, (0, 0, 0), (0, 0, 0), 0.0, False, 99), now)

@@ -349,7 +349,8 @@ def test_sensor_samples_and_holds_at_its_rate():
     for i in range(0, 81):  # 20 ms at 0.25 ms steps; the true force changes every call
         t = i * 250_000
         s.measure(t, (0.0, 0.0, float(i)))
-        r = s.read()
+        r, n = s.read_sample()
+        assert r == s.read() and n == t // period + 1  # the number of the sample held
         held.setdefault(t // period, set()).add(r)
         if t % period == 0:  # a sample is taken now, from the force now
             assert r[2] == pytest.approx(i + 0.5, abs=0.06)
