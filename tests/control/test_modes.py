@@ -601,38 +601,25 @@ def segment_ks(rows: list[Row]) -> list[float]:
     return ks
 
 
-@pytest.mark.parametrize("sample_every", [2, 3, 5])
-def test_adaptive_estimator_skips_a_repeated_force_sample(sample_every):
-    """A sensor slower than the loop repeats its last sample while the robot moves on.
-    Told which readings are repeats, the segment estimator sees only samples on the linear
-    object's line and every k_j is its stiffness; fed the repeats as samples, the pairs of
-    an old force and a new position pull the estimates down (here by 2, 4 and 8 %: the
-    longer a sample is repeated, the more)."""
+@pytest.mark.parametrize("every", [2, 3, 5])
+@pytest.mark.parametrize("repeats", ["sample_every", "position_every"])
+def test_adaptive_estimator_skips_a_repeated_reading(repeats, every):
+    """A sensor (or robot) slower than the loop repeats its last reading while the other
+    moves on. Told which periods repeat one, the segment estimator sees only points on the
+    linear object's line and every k_j is its stiffness; fed them as samples, an old force
+    with a new position pulls the estimates down (by 2, 4 and 8 % here: the longer a
+    reading repeats, the more), a new force with an old position pushes them up."""
     path = press_and_hold(1.0)
-    told, _, _ = run(ControlParams(), path, lag_s=0.02, sample_every=sample_every)
+    told, _, _ = run(ControlParams(), path, lag_s=0.02, **{repeats: every})
     ks = segment_ks(told)
     assert len(ks) >= 5 and max(abs(k / 300.0 - 1.0) for k in ks) < 1e-9
-    fooled, _, _ = run(
-        ControlParams(), path, lag_s=0.02, sample_every=sample_every, flag_repeats=False
-    )
+    fooled, _, _ = run(ControlParams(), path, lag_s=0.02, flag_repeats=False, **{repeats: every})
     ks = segment_ks(fooled)
-    assert len(ks) >= 5 and all(k / 300.0 < 0.99 for k in ks)
-
-
-@pytest.mark.parametrize("position_every", [2, 3, 5])
-def test_adaptive_estimator_skips_a_repeated_position(position_every):
-    """The other way round: the robot's position reading repeats while the force moves on
-    (FRI messages late or lost). Told, every k_j is the object's; fed as samples, a force
-    that changed while the position stood still pushes the estimates up."""
-    path = press_and_hold(1.0)
-    told, _, _ = run(ControlParams(), path, lag_s=0.02, position_every=position_every)
-    ks = segment_ks(told)
-    assert len(ks) >= 5 and max(abs(k / 300.0 - 1.0) for k in ks) < 1e-9
-    fooled, _, _ = run(
-        ControlParams(), path, lag_s=0.02, position_every=position_every, flag_repeats=False
-    )
-    ks = segment_ks(fooled)
-    assert len(ks) >= 5 and max(k / 300.0 for k in ks) > 1.01
+    assert len(ks) >= 5
+    if repeats == "sample_every":
+        assert all(k / 300.0 < 0.99 for k in ks)
+    else:
+        assert max(k / 300.0 for k in ks) > 1.01
 
 
 @pytest.mark.parametrize("sample_every", [2, 3])
