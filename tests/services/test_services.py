@@ -323,5 +323,7 @@ def test_link_shim_jitter_and_loss_through_zenoh(pair_factory, tmp_path):
     # 50 ms plus transport and scheduling: at most 5 ms late, as the other two-process
     # tests allow (a full suite on 2 cores measured 53.1 ms and 53.7 ms)
     assert 49.5 < q50 < 55.0, q50
-    assert 4.2 < sigma < 5.8, sigma
+    # the shim's 5 ms, not none nor twice that; the scheduling's own spread adds to it in
+    # quadrature (a CI run under 440 ms/s of hypervisor steal measured 6.93 ms)
+    assert 4.2 < sigma < 7.5, sigma
     assert d.min() > 20.0  # 6 sigma below the mean: no message skipped the delay
