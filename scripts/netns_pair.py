@@ -331,6 +331,9 @@ class Watcher:
 
     def __init__(self, pair: NetnsPair, name: str, endpoint: str) -> None:
         self.latest: dict | None = None
+        self.answers: list[tuple[float, float]] = []
+        """(monotonic arrival, f_e) of every answer: when the watcher saw what, for a run
+        whose limit came late or never."""
         self.proc = subprocess.Popen(
             ["ip", "netns", "exec", pair.slave.ns, sys.executable, "-c", WATCHER, name, endpoint],
             stdout=subprocess.PIPE,
@@ -347,6 +350,7 @@ class Watcher:
         for line in self.proc.stdout:
             with contextlib.suppress(ValueError):
                 self.latest = json.loads(line)
+                self.answers.append((time.monotonic(), float(self.latest.get("f_e", 0.0))))
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -403,9 +407,10 @@ def run_on(pair: NetnsPair, opts: RunOptions) -> dict:
         if pair.procs["slave"].poll() is not None or time.monotonic() > t_end:
             raise NetnsError(f"the slave did not start: {pair.log_text('slave')[-2000:]}")
         time.sleep(0.05)
-    watcher = None
+    watcher = watched = None
     if opts.tbf_kbps is not None and opts.tbf_at_force_N is not None:
-        watcher = Watcher(pair, name, endpoint)
+        watcher = watched = Watcher(pair, name, endpoint)
+        t_watcher = time.monotonic()
     pair.spawn(
         pair.master,
         [*common, "-c", str(write_link_config(out / "master-link.toml", link)), "--connect",
@@ -467,8 +472,22 @@ def run_on(pair: NetnsPair, opts: RunOptions) -> dict:
         "qdiscs": qdiscs,
         "events": [(what, round(t - t0, 3)) for what, t in events],
         "shaped": shaped,
+        "watcher": None if watched is None else watcher_figures(watched, t_watcher, t0),
     }
     return figures(pair, opts, raw)
+
+
+def watcher_figures(w: Watcher, started: float, t0: float) -> dict:
+    """When the status watcher answered (s from the run's first sample): a limit that came
+    late or never says whether the slave pressed late or its status came late."""
+    t = [a[0] for a in w.answers]
+    return {
+        "started_s": round(started - t0, 3),
+        "answers": len(t),
+        "first_answer_s": round(t[0] - t0, 3) if t else None,
+        "longest_gap_s": round(max(np.diff(t)), 3) if len(t) > 1 else None,
+        "max_f_e_N": max((a[1] for a in w.answers), default=None),
+    }
 
 
 def _series(path: Path) -> dict[str, np.ndarray]:
@@ -557,6 +576,7 @@ def figures(pair: NetnsPair, opts: RunOptions, raw: dict) -> dict:
         "connections": raw["connections"],
         "qdiscs": raw["qdiscs"],
         "events": raw["events"],
+        "watcher": raw["watcher"],
     }
     ms_path, ss_path = out / "master" / "summary.json", out / "slave" / "summary.json"
     if not (ms_path.exists() and ss_path.exists()):
@@ -689,6 +709,13 @@ def report(f: dict, opts: RunOptions) -> list[str]:
                 )
     for what, t in f["events"]:
         lines.append(f"at {t:.2f} s: {what}")
+    if f.get("watcher"):
+        w = f["watcher"]
+        lines.append(
+            f"status watcher: started at {w['started_s']:.2f} s, {w['answers']} answers, the "
+            f"first at {w['first_answer_s']} s, longest gap {w['longest_gap_s']} s, max f_e "
+            f"{w['max_f_e_N']} N"
+        )
     if "summaries" in f:
         lines += [
             f"stable {f['stable']}, task completed {f['task_completed']}; max |f_e| "

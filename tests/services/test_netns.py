@@ -158,7 +158,7 @@ def test_b_a_kernel_rate_limit_below_the_traffic(netns, shim_run):
     assert [what.split(" ")[:2] for what, _ in f["events"]] == [
         ["tbf", "added"],
         ["tbf", "removed"],
-    ], f["events"]
+    ], (f["events"], f["watcher"])
     # safe: exits, the slave's force under its limit + 0.5 N, the handle's force, its rate
     # and the rendered stiffness within the master's limits
     assert not failed_checks(f, opts)
