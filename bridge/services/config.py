@@ -287,14 +287,19 @@ class SlaveServiceConfig:
     """Protocol stand-ins for real drivers (`ammt standins`, started by `ammt demo`)."""
 
 
-STANDIN_KEYS = {"fri", "netft", "send_period_ms", "noise_std"}
+STANDIN_KEYS = {"fri", "netft", "send_period_ms", "noise_std", "rt_priority"}
+STANDIN_RT_PRIORITY = 60
+"""The stand-ins' threads ask for SCHED_FIFO at this priority by default (0: they do not):
+they simulate a controller and a sensor that have processors of their own, so the load of
+the machine they share with the slave must not starve them; below the servos' (70, 80)
+and their drivers' I/O threads (69, 79), which preempt them."""
 STANDIN_SEND_PERIODS_MS = (1, 2, 5, 10)
 """The send periods an FRI controller offers (the stand-in's too)."""
 
 
 def _check_standins(table: dict[str, Any], where: str) -> None:
     """`[standins]` values: fri and netft true/false, send_period_ms one of the FRI periods,
-    noise_std a force (N)."""
+    noise_std a force (N), rt_priority 0 (SCHED_OTHER) to 99."""
     for key in ("fri", "netft"):
         if key in table and not isinstance(table[key], bool):
             raise ConfigError(f"{where}: {key} = {show(table[key])}: must be true or false")
@@ -305,11 +310,15 @@ def _check_standins(table: dict[str, Any], where: str) -> None:
                 f"{where}: send_period_ms = {show(v)}; allowed: "
                 + ", ".join(map(str, STANDIN_SEND_PERIODS_MS))
             )
-    if "noise_std" in table:
-        try:
-            check_number("noise_std", table["noise_std"], 0.0, 100.0, unit="N")
-        except ValueError as e:
-            raise ConfigError(f"{where}: {e}", detail=str(e)) from None
+    for key, lo, hi, unit, integer in (
+        ("noise_std", 0.0, 100.0, "N", False),
+        ("rt_priority", 0, 99, "", True),
+    ):
+        if key in table:
+            try:
+                check_number(key, table[key], lo, hi, unit=unit, integer=integer)
+            except ValueError as e:
+                raise ConfigError(f"{where}: {e}", detail=str(e)) from None
 
 
 TABLES = {

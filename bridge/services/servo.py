@@ -339,6 +339,45 @@ def realtime(rt_priority: int, cpu: int) -> dict[str, str]:
     return out
 
 
+def start_realtime_threads(start: Callable[[], object], rt_priority: int) -> str:
+    """Call `start`, which starts threads, at SCHED_FIFO `rt_priority` (0: not asked): a
+    thread inherits its creator's policy, so those threads run at it; the calling thread
+    then goes back to SCHED_OTHER. Not pinned. What was applied, or why not."""
+    if rt_priority <= 0:
+        start()
+        return "SCHED_OTHER (not asked)"
+    sched = realtime(rt_priority, cpu=-2)["sched"]
+    try:
+        start()
+    finally:
+        leave_realtime()
+    return sched
+
+
+def raise_io_threads(rt_priority: int) -> str:
+    """The process's other Python threads at SCHED_FIFO `rt_priority`, on any CPU: in a
+    servo process those are the drivers' I/O threads, started when the devices opened
+    (FRI's receive-and-answer, Net F/T's receive), which block on their sockets between
+    datagrams. At normal priority they starve when the machine is loaded, and the servo
+    reads their last sample again (measured in `ammt demo` with the FRI and Net F/T
+    stand-ins and a test suite on both cores: 574-767 of about 6 700 periods with a repeated
+    position or force; in one run 1031 FRI answers over 50 ms late). What was applied, or
+    why not."""
+    me = threading.get_ident()
+    raised, refused = [], []
+    for t in threading.enumerate():
+        if t.ident == me or t.native_id is None or not t.is_alive():
+            continue
+        try:
+            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(rt_priority))
+            raised.append(t.name)
+        except (OSError, AttributeError) as e:
+            refused.append(f"{t.name} ({e})")
+    out = [f"SCHED_FIFO {rt_priority}: {', '.join(raised)}"] if raised else []
+    out += [f"refused: {', '.join(refused)}"] if refused else []
+    return "; ".join(out) or "none"
+
+
 def leave_realtime() -> None:
     """Back to SCHED_OTHER once the loop is over (forces off, robot holding): what the
     servo does next (closing the device, writing its report, the interpreter's exit, tens
@@ -812,7 +851,8 @@ class _ServoRole:
 
     def _realtime(self, loop: Any, loop_cfg: Any) -> None:
         """gc collected, frozen and disabled (`run` turns it back on); then SCHED_FIFO and
-        the CPU as configured (`realtime`); the shorter spin when FIFO was granted. The
+        the CPU as configured (`realtime`), the drivers' I/O threads one below it
+        (`raise_io_threads`); the shorter spin when FIFO was granted. The
         collection comes first: a full collection at FIFO priority on the CPU the other
         servo runs on holds that servo off it for as long as it takes (one demo before this
         order had the slave's loop 8.7 ms late as the master's servo started; none of four
@@ -824,6 +864,8 @@ class _ServoRole:
         self.extras.update(realtime(loop_cfg.servo_rt_priority, loop_cfg.servo_cpu))
         if self.extras["sched"].startswith("SCHED_FIFO"):
             loop.spin_ns = min(loop.spin_ns, int(loop_cfg.fifo_spin_us * 1e3))
+            # just below the servo: it preempts them on its CPU, they preempt the rest
+            self.extras["io_threads"] = raise_io_threads(max(1, loop_cfg.servo_rt_priority - 1))
         self.extras["spin_us"] = loop.spin_ns / 1e3
         self.extras["gc"] = "frozen and disabled in the loop"
 

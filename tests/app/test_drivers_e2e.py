@@ -67,6 +67,15 @@ def test_demo_with_the_slave_on_the_fri_and_netft_drivers(tmp_path):
     assert "FRI controller on 127.0.0.2:" in st and ":30200 " not in st
     slave = json.loads((tmp_path / "slave" / "summary.json").read_text())
     assert slave["episode"] >= 1 and slave["segment"] > 10  # it estimated through the drivers
+    # where SCHED_FIFO is granted the drivers' I/O threads and the stand-ins' run at it
+    # (the machine's load starved them: repeated samples); where not, each says so
+    sv = slave["servo"]
+    if sv["sched"].startswith("SCHED_FIFO"):
+        io = sv["io_threads"]
+        assert io.startswith("SCHED_FIFO 69: ") and "fri-" in io and "netft-" in io, sv
+        assert "threads: SCHED_FIFO 60" in st, st
+    else:
+        assert "io_threads" not in sv and "threads: SCHED_OTHER" in st, (sv, st)
 
 
 def test_devices_check_reports_each_device(tmp_path):

@@ -268,6 +268,10 @@ def test_types_and_consistency(tmp_path, text, needle):
         ("noise_std = -1.0", "noise_std"),
         ("noise_std = inf", "noise_std"),
         ("fri = 1", "fri"),
+        ("rt_priority = 100", "rt_priority"),
+        ("rt_priority = -1", "rt_priority"),
+        ("rt_priority = 60.5", "rt_priority"),
+        ("rt_priority = true", "rt_priority"),
     ],
 )
 def test_standins_values(tmp_path, standins, needle):

@@ -614,9 +614,62 @@ def test_a_servo_leaves_sched_fifo_when_its_loop_is_over():
         "print(before == os.SCHED_FIFO, os.sched_getscheduler(0) == os.SCHED_OTHER)\n"
         "leave_realtime()  # twice, or never granted: nothing to do, no error\n"
     )
+    assert _in_child(code) == "True True"
+
+
+def _in_child(code: str) -> str:
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
     ).stdout.strip()
     if out == "refused":
         pytest.skip("SCHED_FIFO is not granted here")
-    assert out == "True True"
+    return out
+
+
+_IO_THREAD = (
+    "import os, threading\n"
+    "try:\n"
+    "    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\n"
+    "    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
+    "except OSError:\n"
+    "    print('refused'); raise SystemExit\n"
+    "go = threading.Event()\n"
+    "def io():  # a driver's receive thread: blocked between datagrams\n"
+    "    go.wait(30)\n"
+    "def policy(t):\n"
+    "    return os.sched_getscheduler(t.native_id), os.sched_getparam(t.native_id).sched_priority\n"
+)
+
+
+def test_a_servo_raises_its_drivers_io_threads_below_itself():
+    """The drivers' I/O threads (FRI's answers, Net F/T's samples) at SCHED_FIFO one below
+    the servo, so the machine's load does not starve them; the calling thread is left as it
+    is (`realtime` sets it). In a child process."""
+    out = _in_child(
+        _IO_THREAD + "from bridge.services.servo import raise_io_threads\n"
+        "t = threading.Thread(target=io, name='fri-30200'); t.start()\n"
+        "said = raise_io_threads(69)\n"
+        "print(said, policy(t) == (os.SCHED_FIFO, 69), os.sched_getscheduler(0) == os.SCHED_OTHER,"
+        " sep='|')\n"
+        "go.set(); t.join()\n"
+    )
+    assert out == "SCHED_FIFO 69: fri-30200|True|True"
+
+
+def test_threads_started_at_sched_fifo_keep_it_and_the_caller_returns():
+    """`ammt standins` starts the simulated controller's and sensor's threads at SCHED_FIFO
+    (they inherit it) and its main thread goes back to SCHED_OTHER; rt_priority 0 asks
+    for nothing."""
+    out = _in_child(
+        _IO_THREAD + "from bridge.services.servo import start_realtime_threads\n"
+        "ts = []\n"
+        "def start():\n"
+        "    ts.append(threading.Thread(target=io)); ts[-1].start()\n"
+        "a = start_realtime_threads(start, 60)\n"
+        "b = start_realtime_threads(start, 0)\n"
+        "me = os.sched_getscheduler(0) == os.SCHED_OTHER\n"
+        "print(a, policy(ts[0]) == (os.SCHED_FIFO, 60), b, policy(ts[1])[0] == os.SCHED_OTHER,"
+        " me, sep='|')\n"
+        "go.set(); [t.join() for t in ts]\n"
+    )
+    assert out == "SCHED_FIFO 60|True|SCHED_OTHER (not asked)|True|True"

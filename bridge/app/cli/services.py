@@ -464,7 +464,8 @@ def cmd_query(args: argparse.Namespace) -> int:
 def cmd_standins(args: argparse.Namespace) -> int:
     from bridge.app.registry import load_config
     from bridge.services.common import setup_logging, stop_on_signals
-    from bridge.services.config import SlaveServiceConfig
+    from bridge.services.config import STANDIN_RT_PRIORITY, SlaveServiceConfig
+    from bridge.services.servo import start_realtime_threads
     from devices.fri.driver import DEFAULT_PORT as FRI_PORT
     from devices.fri.driver import FRIRobot
     from devices.netft import RDT_PORT, NetFTSensor
@@ -524,12 +525,15 @@ def cmd_standins(args: argparse.Namespace) -> int:
                 )
             },
         )
-        hw.start()
+        # their threads at SCHED_FIFO: the machine's load must not starve the simulated
+        # hardware, whose real counterpart has processors of its own
+        sched = start_realtime_threads(hw.start, int(st.get("rt_priority", STANDIN_RT_PRIORITY)))
     except (OSError, ValueError) as e:
         print(f"ammt standins: {e}", file=sys.stderr)
         return 1
     try:
         p = hw.tool_world()
+        log.info("threads: %s", sched)
         log.info(
             "ready: FRI controller on %s:%d sending to %s:%d every %d ms, Net F/T on "
             "127.0.0.1:%d, %s object; tool at (%.4f, %.4f, %.4f) m",
