@@ -62,7 +62,7 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from multiprocessing import shared_memory
 from typing import Any
 
@@ -354,7 +354,7 @@ def start_realtime_threads(start: Callable[[], object], rt_priority: int) -> str
     return sched
 
 
-def raise_io_threads(rt_priority: int) -> str:
+def raise_io_threads(rt_priority: int) -> tuple[str, list[threading.Thread]]:
     """The process's other Python threads at SCHED_FIFO `rt_priority`, on any CPU: in a
     servo process those are the drivers' I/O threads, started when the devices opened
     (FRI's receive-and-answer, Net F/T's receive), which block on their sockets between
@@ -362,32 +362,45 @@ def raise_io_threads(rt_priority: int) -> str:
     reads their last sample again (measured in `ammt demo` with the FRI and Net F/T
     stand-ins and a test suite on both cores: 574-767 of about 6 700 periods with a repeated
     position or force; in one run 1031 FRI answers over 50 ms late). What was applied, or
-    why not."""
+    why not, and the threads raised (for `leave_realtime`)."""
     me = threading.get_ident()
-    raised, refused = [], []
+    raised: list[str] = []
+    refused: list[str] = []
+    done: list[threading.Thread] = []
     for t in threading.enumerate():
         if t.ident == me or t.native_id is None or not t.is_alive():
             continue
         try:
             os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(rt_priority))
             raised.append(t.name)
+            done.append(t)
         except (OSError, AttributeError) as e:
             refused.append(f"{t.name} ({e})")
     out = [f"SCHED_FIFO {rt_priority}: {', '.join(raised)}"] if raised else []
     out += [f"refused: {', '.join(refused)}"] if refused else []
-    return "; ".join(out) or "none"
+    return "; ".join(out) or "none", done
 
 
-def leave_realtime() -> None:
-    """Back to SCHED_OTHER once the loop is over (forces off, robot holding): what the
-    servo does next (closing the device, writing its report, the interpreter's exit, tens
-    of milliseconds) must not hold the other servo off its CPU (measured: the slave's loop
+def leave_realtime(threads: Sequence[threading.Thread] = ()) -> None:
+    """Back to SCHED_OTHER once the loop is over (forces off, robot holding), this thread
+    and those of `threads` still running (the I/O threads `raise_io_threads` raised; a
+    thread that ended is skipped: its id may be another process's by now): what the servo
+    does next (closing the device, writing its report, the interpreter's exit, tens of
+    milliseconds) must not hold the other servo off its CPU (measured: the slave's loop
     19-33 ms late when the master's servo ended at FIFO 80)."""
-    try:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass  # not granted in the first place, or not Linux: nothing to leave
+    ids = [0] + [
+        t.native_id
+        for t in threads
+        if t.native_id is not None
+        and t.is_alive()
+        and os.path.exists(f"/proc/self/task/{t.native_id}")
+    ]
+    for tid in ids:
+        try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except (OSError, AttributeError):
+            pass  # not granted, gone already, or not Linux: nothing to leave
 
 
 def lock_memory() -> str:
@@ -818,6 +831,8 @@ class _ServoRole:
         self.extras: dict[str, Any] = {"pid": os.getpid()}
         self.t0_ns = 0
         self.ppid = os.getppid()
+        self.io_threads: list[threading.Thread] = []
+        """The I/O threads `_realtime` raised (`raise_io_threads`)."""
 
     def write_status(self, state: int) -> None:
         raise NotImplementedError
@@ -865,7 +880,11 @@ class _ServoRole:
         if self.extras["sched"].startswith("SCHED_FIFO"):
             loop.spin_ns = min(loop.spin_ns, int(loop_cfg.fifo_spin_us * 1e3))
             # just below the servo: it preempts them on its CPU, they preempt the rest
-            self.extras["io_threads"] = raise_io_threads(max(1, loop_cfg.servo_rt_priority - 1))
+            if loop_cfg.servo_rt_priority >= 2:
+                said, self.io_threads = raise_io_threads(loop_cfg.servo_rt_priority - 1)
+            else:
+                said = "not raised: no priority below the servo's 1"
+            self.extras["io_threads"] = said
         self.extras["spin_us"] = loop.spin_ns / 1e3
         self.extras["gc"] = "frozen and disabled in the loop"
 
@@ -978,7 +997,7 @@ class MasterServo(_ServoRole):
                             try:
                                 device.enable_force(False)
                             finally:
-                                leave_realtime()
+                                leave_realtime(self.io_threads)
                                 gc.enable()
                                 log_directly(f"{self.spec.role}-servo")
                     self.extras["end"] = reason
@@ -1200,7 +1219,7 @@ class SlaveServo(_ServoRole):
                         try:
                             robot.hold()
                         finally:
-                            leave_realtime()
+                            leave_realtime(self.io_threads)
                             gc.enable()
                             log_directly(f"{self.spec.role}-servo")
                     self.extras["end"] = reason

@@ -520,9 +520,13 @@ class SimKukaController:
                     self._tick(now, min(now - last, 0.05))
                     last = now
                     deadline += self.period
-                    if now - deadline > 5 * self.period:  # stalled: resynchronise, no burst
+                    # stalled, or ticks that cost more than a period: resynchronise from
+                    # the time after the tick, no burst (at SCHED_FIFO a loop that never
+                    # reaches the select below would hold its CPU)
+                    after = time.monotonic()
+                    if after - deadline > 5 * self.period:
                         self.overruns += 1
-                        deadline = now + self.period
+                        deadline = after + self.period
                     continue
                 ready, _, _ = select.select([sock], [], [], min(deadline - now, 0.002))
                 if ready:

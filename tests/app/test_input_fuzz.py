@@ -268,10 +268,10 @@ def test_types_and_consistency(tmp_path, text, needle):
         ("noise_std = -1.0", "noise_std"),
         ("noise_std = inf", "noise_std"),
         ("fri = 1", "fri"),
-        ("rt_priority = 100", "rt_priority"),
-        ("rt_priority = -1", "rt_priority"),
-        ("rt_priority = 60.5", "rt_priority"),
-        ("rt_priority = true", "rt_priority"),
+        ("rt_priority = 100", "rt_priority = 100: must be an integer in \\[0, 99\\]"),
+        ("rt_priority = -1", "rt_priority = -1: must be an integer"),
+        ("rt_priority = 60.5", "rt_priority = 60.5: must be an integer"),
+        ("rt_priority = true", "rt_priority = True: must be an integer"),
     ],
 )
 def test_standins_values(tmp_path, standins, needle):
@@ -279,6 +279,13 @@ def test_standins_values(tmp_path, standins, needle):
     p.write_text(f"[standins]\n{standins}\n")
     with pytest.raises(ConfigError, match=needle):
         load_config(SlaveServiceConfig, str(p))
+
+
+@pytest.mark.parametrize("value", [0, 60, 99])
+def test_standins_rt_priority_is_taken(tmp_path, value):
+    p = tmp_path / "s.toml"
+    p.write_text(f"[standins]\nrt_priority = {value}\n")
+    assert load_config(SlaveServiceConfig, str(p)).standins["rt_priority"] == value
 
 
 def test_unreadable_config_files_are_one_line(tmp_path):

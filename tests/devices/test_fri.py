@@ -989,3 +989,33 @@ def test_bad_arguments():
         robot.command((math.nan, 0.0, 0.0))
     with pytest.raises(DeviceError, match="not open"):
         robot.position()
+
+
+def test_the_stand_in_waits_between_ticks_that_cost_more_than_its_period(monkeypatch):
+    """`ammt standins` runs this loop at SCHED_FIFO: ticks that take longer than the send
+    period must still leave it waiting in its select now and then (resynchronised from the
+    time after the tick), or it would hold its CPU. Each tick here takes 3 periods."""
+    import select as select_module
+
+    import sim_backends.standins.fri as fri_sim
+
+    waited = []
+
+    def counting_select(r, w, x, timeout):
+        waited.append(timeout)
+        return select_module.select(r, w, x, timeout)
+
+    monkeypatch.setattr(fri_sim, "select", types.SimpleNamespace(select=counting_select))
+    with SimKukaController(client_port=fri_port(), send_period_ms=1) as sim:
+        slow = sim._tick
+
+        def slow_tick(now, dt):
+            slow(now, dt)
+            time.sleep(0.003)
+
+        monkeypatch.setattr(sim, "_tick", slow_tick)
+        time.sleep(0.4)
+        n = len(waited)
+    print(f"{sim.overruns} resynchronisations, {n} waits in 0.4 s")
+    # before the fix: a handful of waits at the start, then none (about 100 ticks in a row)
+    assert sim.overruns >= 5 and n >= 10, (sim.overruns, n)

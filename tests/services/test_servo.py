@@ -628,8 +628,8 @@ def _in_child(code: str) -> str:
 
 _IO_THREAD = (
     "import os, threading\n"
-    "try:\n"
-    "    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\n"
+    "try:  # the highest priority asked below\n"
+    "    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(69))\n"
     "    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
     "except OSError:\n"
     "    print('refused'); raise SystemExit\n"
@@ -644,16 +644,21 @@ _IO_THREAD = (
 def test_a_servo_raises_its_drivers_io_threads_below_itself():
     """The drivers' I/O threads (FRI's answers, Net F/T's samples) at SCHED_FIFO one below
     the servo, so the machine's load does not starve them; the calling thread is left as it
-    is (`realtime` sets it). In a child process."""
+    is (`realtime` sets it); `leave_realtime` puts them back once the loop is over. In a
+    child process."""
     out = _in_child(
         _IO_THREAD + "from bridge.services.servo import raise_io_threads\n"
         "t = threading.Thread(target=io, name='fri-30200'); t.start()\n"
-        "said = raise_io_threads(69)\n"
-        "print(said, policy(t) == (os.SCHED_FIFO, 69), os.sched_getscheduler(0) == os.SCHED_OTHER,"
-        " sep='|')\n"
+        "from bridge.services.servo import leave_realtime\n"
+        "said, ids = raise_io_threads(69)\n"
+        "raised = policy(t) == (os.SCHED_FIFO, 69) and ids == [t]\n"
+        "caller = os.sched_getscheduler(0) == os.SCHED_OTHER\n"
+        "leave_realtime(ids)  # the loop is over: they go back too\n"
+        "print(said, raised, caller, policy(t)[0] == os.SCHED_OTHER, sep='|')\n"
         "go.set(); t.join()\n"
+        "leave_realtime(ids)  # a thread that is gone: nothing to do, no error\n"
     )
-    assert out == "SCHED_FIFO 69: fri-30200|True|True"
+    assert out == "SCHED_FIFO 69: fri-30200|True|True|True"
 
 
 def test_threads_started_at_sched_fifo_keep_it_and_the_caller_returns():
@@ -667,7 +672,13 @@ def test_threads_started_at_sched_fifo_keep_it_and_the_caller_returns():
         "    ts.append(threading.Thread(target=io)); ts[-1].start()\n"
         "a = start_realtime_threads(start, 60)\n"
         "b = start_realtime_threads(start, 0)\n"
-        "me = os.sched_getscheduler(0) == os.SCHED_OTHER\n"
+        "def fails():\n"
+        "    raise RuntimeError('port busy')\n"
+        "try:\n"
+        "    start_realtime_threads(fails, 60)\n"
+        "except RuntimeError:\n"
+        "    pass\n"
+        "me = os.sched_getscheduler(0) == os.SCHED_OTHER  # also after a start that failed\n"
         "print(a, policy(ts[0]) == (os.SCHED_FIFO, 60), b, policy(ts[1])[0] == os.SCHED_OTHER,"
         " me, sep='|')\n"
         "go.set(); [t.join() for t in ts]\n"

@@ -527,7 +527,13 @@ def cmd_standins(args: argparse.Namespace) -> int:
         )
         # their threads at SCHED_FIFO: the machine's load must not starve the simulated
         # hardware, whose real counterpart has processors of its own
-        sched = start_realtime_threads(hw.start, int(st.get("rt_priority", STANDIN_RT_PRIORITY)))
+        try:
+            sched = start_realtime_threads(
+                hw.start, int(st.get("rt_priority", STANDIN_RT_PRIORITY))
+            )
+        except BaseException:
+            hw.close()  # a stand-in that did start stops (its thread at FIFO among them)
+            raise
     except (OSError, ValueError) as e:
         print(f"ammt standins: {e}", file=sys.stderr)
         return 1
