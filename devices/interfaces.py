@@ -137,6 +137,24 @@ class NewSample:
         return new
 
 
+class SlaveReadings:
+    """A slave period's measurements: the robot's position, the sensor's force, and
+    whether both are new (`SlaveController.step`'s `fresh`: the estimators skip a period
+    in which either device repeated its last reading)."""
+
+    __slots__ = ("robot", "sensor", "_new_position", "_new_force")
+
+    def __init__(self, robot: Robot, sensor: ForceSensor) -> None:
+        self.robot, self.sensor = robot, sensor
+        self._new_position, self._new_force = NewSample(), NewSample()
+
+    def __call__(self) -> tuple[Vec3, Vec3, bool]:
+        p_s, p_number = self.robot.read_position()
+        f, f_number = self.sensor.read_sample()
+        # `&`, not `and`: both trackers see every period's number
+        return p_s, f, self._new_position(p_number) & self._new_force(f_number)
+
+
 @runtime_checkable
 class FlangePoseSource(Protocol):
     """A robot that knows where its flange is (optional; the `fri` driver does): what a sensor

@@ -650,8 +650,7 @@ class NetFTSensor(ForceSensor):
     def read(self) -> Vec3:
         """Newest contact force (N) in the base frame, bias and tool weight removed;
         DeviceError if the stream is stale."""
-        w = self.frames(self._fresh())[1]
-        return (w[0], w[1], w[2])
+        return self.read_sample()[0]
 
     def read_sample(self) -> tuple[Vec3, int]:
         """`read()` and the sample's ft_sequence (the sensor's own counter, which never

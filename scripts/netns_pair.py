@@ -331,6 +331,7 @@ class Watcher:
 
     def __init__(self, pair: NetnsPair, name: str, endpoint: str) -> None:
         self.latest: dict | None = None
+        self.started = time.monotonic()
         self.answers: list[tuple[float, float]] = []
         """(monotonic arrival, f_e) of every answer: when the watcher saw what, for a run
         whose limit came late or never."""
@@ -410,7 +411,6 @@ def run_on(pair: NetnsPair, opts: RunOptions) -> dict:
     watcher = watched = None
     if opts.tbf_kbps is not None and opts.tbf_at_force_N is not None:
         watcher = watched = Watcher(pair, name, endpoint)
-        t_watcher = time.monotonic()
     pair.spawn(
         pair.master,
         [*common, "-c", str(write_link_config(out / "master-link.toml", link)), "--connect",
@@ -472,17 +472,17 @@ def run_on(pair: NetnsPair, opts: RunOptions) -> dict:
         "qdiscs": qdiscs,
         "events": [(what, round(t - t0, 3)) for what, t in events],
         "shaped": shaped,
-        "watcher": None if watched is None else watcher_figures(watched, t_watcher, t0),
+        "watcher": None if watched is None else watcher_figures(watched, t0),
     }
     return figures(pair, opts, raw)
 
 
-def watcher_figures(w: Watcher, started: float, t0: float) -> dict:
+def watcher_figures(w: Watcher, t0: float) -> dict:
     """When the status watcher answered (s from the run's first sample): a limit that came
     late or never says whether the slave pressed late or its status came late."""
     t = [a[0] for a in w.answers]
     return {
-        "started_s": round(started - t0, 3),
+        "started_s": round(w.started - t0, 3),
         "answers": len(t),
         "first_answer_s": round(t[0] - t0, 3) if t else None,
         "longest_gap_s": round(max(np.diff(t)), 3) if len(t) > 1 else None,

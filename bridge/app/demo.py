@@ -740,7 +740,8 @@ def merge_summaries(
         "slave_rate_hz": ss.get("loop", {}).get("rate_hz"),
         "slave_lateness_us_p99": ss.get("loop", {}).get("lateness_us_p99"),
         "slave_worst_second": _worst(ss.get("loop", {})),
-        # periods whose force reading repeated the sensor's last sample (not estimated on)
+        # periods whose position or force repeated its device's last reading (the
+        # estimators skipped them)
         "slave_repeated_samples": ss.get("repeated_samples"),
         "rejected": ms["s2m"]["rejected_total"] + ss["m2s"]["rejected_total"],
         # the slave holding after the master has finished is the end of the run, not a fault

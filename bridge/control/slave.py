@@ -37,9 +37,10 @@ repeats its last reading while the other moves on: an old force with a new posit
 the estimates down, a new force with an old position (a segment closing while x_s stands
 still) up. A loaded 2-core machine running the FRI and Net F/T stand-ins repeated about
 half of the slave's force readings; in 6 demos each, the median k_j was 0.40-0.80 of the
-object's local stiffness with them, 0.86-0.93 without; one demo that skipped only the
-repeated forces had a k_j of 22 kN/m (the object's is about 0.6 kN/m there) from a force
-that changed while the position stood still.
+object's local stiffness when every period was estimated on, 0.91-1.04 when the periods
+with a repeated position or force were skipped; one demo that skipped only the repeated
+forces had a k_j of 22 kN/m (the object's is about 0.6 kN/m there) from a force that
+changed while the position stood still.
 """
 
 from __future__ import annotations
@@ -157,7 +158,7 @@ class SlaveController:
         self.p_s: Vec3 = (0.0, 0.0, 0.0)
         self.f_e = 0.0
         self.fresh = True
-        """Whether the last `step`'s f_e was a new sample of the sensor's."""
+        """Whether the last `step`'s p_s and f_e were both new measurements."""
         self.master: MasterToSlave | None = None
         self.t_last_ns: int | None = None
         self._resume = False
@@ -272,9 +273,7 @@ class SlaveController:
             elif f_e < 0.5 * p.f_sn:
                 self.seg.stop()  # lost the contact before a stiffness was computed
             else:
-                k = self.seg.step(x_s, f_e) if self.fresh else None
-                if k is not None:
-                    self._new_k(k)
+                if self._segment_step(x_s, f_e):
                     self.mode = _HOLD_CONTACT
                     self.x_hold = p_s
                     self.fc.rls.reset()
@@ -282,9 +281,7 @@ class SlaveController:
                     return p_s
             return master.x_m
         if mode is _HOLD_CONTACT:
-            k = self.seg.step(x_s, f_e) if self.fresh else None
-            if k is not None:
-                self._new_k(k)
+            self._segment_step(x_s, f_e)
             if master.rendering and master.f_md >= f_e:
                 self.mode = _FORCE
                 self._start_force(x_s, f_e, master.f_md)
@@ -295,9 +292,7 @@ class SlaveController:
                 assert self.x_hold is not None  # set on entering HOLD_CONTACT
                 return self.x_hold
         if self.mode is _FORCE:
-            k = self.seg.step(x_s, f_e) if self.fresh else None
-            if k is not None:
-                self._new_k(k)
+            self._segment_step(x_s, f_e)
             if master.scale < 1.0:
                 self.regain_until_ns = t_ns + REGAIN_NS
             elif f_e <= p.f_sn and (t_ns >= self.regain_until_ns or master.f_md <= p.f_sn):
@@ -318,6 +313,15 @@ class SlaveController:
             return master.x_m
         assert self.x_hold is not None  # set on entering HOLD_RELEASE
         return self.x_hold
+
+    def _segment_step(self, x_s: float, f_e: float) -> bool:
+        """The segments' estimate of this period (a new measurement only: `fresh`); True
+        when a segment closed with a new stiffness."""
+        k = self.seg.step(x_s, f_e) if self.fresh else None
+        if k is None:
+            return False
+        self._new_k(k)
+        return True
 
     def _new_k(self, k: float) -> None:
         self.k = k

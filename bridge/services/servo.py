@@ -69,7 +69,7 @@ from typing import Any
 from bridge.services.steal import StealMeter
 from bridge.wire.clock import SHIFT_NS
 from bridge.wire.messages import thread_packer
-from devices.interfaces import DeviceError, NewSample
+from devices.interfaces import DeviceError, SlaveReadings
 
 log = logging.getLogger("ammt.servo")
 
@@ -1241,7 +1241,7 @@ class SlaveServo(_ServoRole):
         exit_ns = wd.timeout_ns + wd.ramp_ns + EXIT_GRACE_NS
         push, wake = ch.ring.push, self.wake_fd
         net = _NetworkView(self, "holding position")
-        new_position, new_force = NewSample(), NewSample()
+        readings = SlaveReadings(robot, sensor)
         t_extras = 0
         i = 0
         t0 = None
@@ -1259,8 +1259,7 @@ class SlaveServo(_ServoRole):
                 return why
             wd.step(now, None if net.parent_gone else net.last_arrival)
             was_holding = st.holding
-            p_s, p_number = robot.read_position()
-            f, f_number = sensor.read_sample()
+            p_s, f, fresh = readings()
             tk = st.tick(
                 now,
                 p_s,
@@ -1268,7 +1267,7 @@ class SlaveServo(_ServoRole):
                 msg,
                 master_silent=wd.tripped,
                 arrival_ns=arrival or None,
-                fresh=new_position(p_number) & new_force(f_number),  # &: both see each period
+                fresh=fresh,
             )
             if tk.holding:
                 if not was_holding:

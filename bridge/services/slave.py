@@ -29,7 +29,7 @@ from bridge.services.servo import STATE_NAMES, LoopView, Servo, ServoError, slav
 from bridge.services.spool import RowSpool
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
 from bridge.wire.units import F_TARGET
-from devices.interfaces import ForceSensor, NewSample, Robot
+from devices.interfaces import ForceSensor, Robot, SlaveReadings
 
 log = logging.getLogger("ammt.slave")
 
@@ -398,7 +398,7 @@ class SlaveService(ServiceBase):
         slog = self.slog
         if slog is not None:
             slog.rec.metadata("link", ep.pump.settings.as_dict())
-        new_position, new_force = NewSample(), NewSample()
+        readings = SlaveReadings(robot, sensor)
         i = 0
         t0 = None
         self.state = "running"
@@ -423,8 +423,7 @@ class SlaveService(ServiceBase):
             msg = inbox.take()
             wd.step(now, inbox.last_arrival_ns)
             was_holding = st.holding
-            p_s, p_number = robot.read_position()
-            f, f_number = sensor.read_sample()
+            p_s, f, fresh = readings()
             tk = st.tick(
                 now,
                 p_s,
@@ -432,7 +431,7 @@ class SlaveService(ServiceBase):
                 msg,
                 master_silent=wd.tripped,
                 arrival_ns=inbox.taken_arrival_ns,
-                fresh=new_position(p_number) & new_force(f_number),  # &: both see each period
+                fresh=fresh,
             )
             self.repeated_samples += not tk.fresh
             if tk.holding:

@@ -307,10 +307,7 @@ class FRIRobot(Robot):
 
     def position(self) -> Vec3:
         """Measured tool position (m): forward kinematics of the measured joints."""
-        with self._lock:
-            _, p_meas = self._need()
-            p = p_meas - self.origin
-        return (float(p[0]), float(p[1]), float(p[2]))
+        return self.read_position()[0]
 
     def read_position(self) -> tuple[Vec3, int]:
         """`position()` and the controller's sequence counter of the monitoring message it

@@ -243,8 +243,9 @@ def test_demo_runs_while_ammt_standins_holds_the_default_ports(tmp_path):
     s = json.loads(r["stdout"])
     # the press ran through the demo's own stand-ins, within the master's force cap. Not
     # its stability: with two stand-ins, the demo and another test on two cores, the
-    # simulated hardware is starved (FRI quality POOR, most readings repeats) in some runs;
-    # the stand-ins demo test above, with one, checks that.
+    # simulated hardware was starved in some CI runs (FRI quality POOR, most readings
+    # repeats; before the stand-ins and the drivers' I/O threads ran at SCHED_FIFO, and
+    # the hypervisor's steal time still can); the stand-ins demo test above checks that.
     assert s["task_completed"] is True and s["mean_force_window_N"] > 2.0, r["stdout"]
     assert s["max_abs_force_N"] <= ControlParams().f_max, r["stdout"]
     # the running stand-ins saw no client of the demo's: their controller never got an answer

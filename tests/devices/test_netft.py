@@ -19,7 +19,13 @@ from hypothesis import strategies as st
 from readings import settled_number
 
 from devices.fri.kinematics import HOME, IiwaKinematics
-from devices.interfaces import DeviceError, FlangePoseSource, ForceSensor, NewSample
+from devices.interfaces import (
+    DeviceError,
+    FlangePoseSource,
+    ForceSensor,
+    NewSample,
+    SlaveReadings,
+)
 from devices.netft import (
     CMD_SET_SOFTWARE_BIAS,
     CMD_START_BUFFERED,
@@ -178,6 +184,25 @@ def test_new_sample_without_numbers_takes_every_reading_as_new():
     new = NewSample()
     assert all(new(None) for _ in range(3))
     assert new(5) and not new(5) and new(6) and new(5)  # any change of number is new
+
+
+def test_slave_readings_are_fresh_only_when_both_devices_moved_on():
+    """Each device's tracker sees every period's number, also when the other one already
+    made the period a repeat: a sensor sample first read in a period whose position was a
+    repeat is a repeat the next period."""
+    positions = iter([1, 1, 2, 3, 3])  # the robot repeats in periods 2 and 5
+    forces = iter([10, 11, 11, 12, 13])  # the sensor in period 3
+
+    class Robot:
+        def read_position(self):
+            return (0.0, 0.0, 0.0), next(positions)
+
+    class Sensor:
+        def read_sample(self):
+            return (0.0, 0.0, 1.0), next(forces)
+
+    readings = SlaveReadings(Robot(), Sensor())  # type: ignore[arg-type]
+    assert [readings()[2] for _ in range(5)] == [True, False, False, True, False]
 
 
 def test_bias_tares_force_and_torque(sim):
