@@ -66,6 +66,14 @@ class SimHapticStation(HapticDevice):
         self.f_shown = 0.0
         self.t_ns: int | None = None
         self.next_plan_ns = 0
+        op = self.operator
+        self._hand: tuple[float, float, float] | None = (
+            (op.hand_stiffness, op.hand_damping, op.hand_mass)  # type: ignore[attr-defined]
+            if op.diagonal_hand
+            else None
+        )
+        """A diagonal hand's (k_h, b_h, m_h), read once (a subject is fixed for its run):
+        `poll` steps the device with them every sample; None: the general hand."""
 
     def open(self) -> None:
         self.device.open()
@@ -106,11 +114,12 @@ class SimHapticStation(HapticDevice):
         if t is None:
             self.t_ns = self.next_plan_ns = t_ns
             return
-        dev, op = self.device, self.operator
-        if not op.diagonal_hand:
+        hand = self._hand
+        if hand is None:
             self._poll_general(t, t_ns)
             return
-        k_h, b_h, m_h = op.hand_stiffness, op.hand_damping, op.hand_mass  # type: ignore[attr-defined]
+        k_h, b_h, m_h = hand
+        dev, op = self.device, self.operator
         while t < t_ns:
             step = t_ns - t
             if step > HAPTIC_SUBSTEP_NS:

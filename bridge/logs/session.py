@@ -135,18 +135,25 @@ _ADDER = """\
 def {name}({params}, *, _b=_b, _pack=_pack, _emit=_emit, _span=_span, _most=_most, _len=len):
 {pre}    _rows = _b.rows
     _rows.append({call})
-    if _len(_rows) == 1:
-        _b.t0 = {t_ns}
-    elif {t_ns} - _b.t0 >= _span or _len(_rows) >= _most:
-        _emit(_b)
+    if {t_ns} >= _b.t_end or _len(_rows) >= _most:
+        if _len(_rows) == 1:
+            _b.t0, _b.t_end = {t_ns}, {t_ns} + _span
+        else:
+            _emit(_b)
 """
 """A tick batch's row adder: the row packed (`bridge.logs.columns.pack_source`), and the
-batch written once it spans `TICK_BATCH_S` of log time or holds `TICK_BATCH_ROWS` rows.
+batch written once it spans `TICK_BATCH_S` of log time or holds `TICK_BATCH_ROWS` rows
+(one comparison a row: an empty batch's `t_end` is before any time, and its first row sets
+`t0` and `t_end`).
 Every name of its own starts with "_" (fields may not), so no field shadows one."""
 
 
+_OPEN = -(2**63)
+"""An empty batch's `t_end`: any row's time is past it."""
+
+
 class _TickBatch:
-    __slots__ = ("ch", "fields", "rows", "t0", "first", "add_record", "add_row")
+    __slots__ = ("ch", "fields", "rows", "t0", "t_end", "first", "add_record", "add_row")
 
     def __init__(self, ch: int, topic: str, emit: Callable[[_TickBatch], None]) -> None:
         self.ch = ch
@@ -154,6 +161,8 @@ class _TickBatch:
         self.rows: list[bytes] = []
         """The open batch's rows, packed (`bridge.logs.columns.row_struct`)."""
         self.t0 = 0
+        self.t_end = _OPEN
+        """`t0` + `TICK_BATCH_S`: the batch is written at its first row at or past this."""
         self.first = 0
         """Index of the open batch's first row in the channel."""
         ns: dict[str, Any] = {
@@ -427,6 +436,7 @@ class SessionLog:
     def _emit(self, b: _TickBatch) -> None:
         self.wire_bytes.drain()  # the messages of the batch's time first, as they happened
         rows, b.rows = b.rows, []
+        b.t_end = _OPEN
         first, b.first = b.first, b.first + len(rows)
         t1 = int.from_bytes(rows[-1][:8], "little", signed=True)  # t_ns: the first field
         self.rec.write_later(b.ch, b.t0, partial(encode_packed, b.fields, rows), t1, first)
