@@ -13,7 +13,6 @@ receiver can count rejects and carry on.
 from __future__ import annotations
 
 import math
-import operator
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -210,6 +209,26 @@ def _new_packer() -> Callable[[object], bytes]:
     return pack
 
 
+def _encoder(spec: tuple[tuple[str, str, float, float], ...], tag: int) -> Callable[..., bytes]:
+    """A message class's `to_wire`: [SCHEMA_VERSION, tag, field, ...] in `spec` order,
+    packed by this thread's packer (`thread_packer`, inlined). Generated with every field
+    read spelled out: this is every message's encode, and a generic one (an attrgetter of
+    the fields, unpacked into the array) takes half as long again. `tests/wire` holds it
+    equal to `msgpack.packb` of the fields."""
+    reads = "".join(f"self.{name}, " for name, _, _, _ in spec)
+    src = (
+        f"def to_wire(self, _version={SCHEMA_VERSION!r}, _tag={tag!r}):\n"
+        "    try:\n"
+        "        pack = _PACKERS.pack\n"
+        "    except AttributeError:\n"
+        "        pack = _new_packer()\n"
+        f"    return pack((_version, _tag, {reads}))\n"
+    )
+    scope: dict[str, object] = {"_PACKERS": _PACKERS, "_new_packer": _new_packer}
+    exec(src, scope)  # noqa: S102 - source built above from our own SPEC, no input in it
+    return scope["to_wire"]  # type: ignore[return-value]
+
+
 class _Wire:
     TAG: ClassVar[int]
     SPEC: ClassVar[tuple[tuple[str, str, float, float], ...]]
@@ -218,8 +237,6 @@ class _Wire:
     __slots__: ClassVar[tuple[str, ...]]
     _VALIDATE: ClassVar[Callable[..., tuple[object, ...] | None]]
     """`_fast_validator(SPEC)`, made with the class."""
-    _VALUES: ClassVar[Callable[[object], tuple[object, ...]]]
-    """The SPEC fields' values of an instance, in order."""
     SINCE: ClassVar[dict[str, int]] = {}
     """Fields added after `OLDEST_LOG_VERSION`, by the schema version that added them; an
     older message lacks them, and they need a default."""
@@ -229,15 +246,12 @@ class _Wire:
         spec = cls.__dict__.get("SPEC")
         if spec is not None:
             cls._VALIDATE = _fast_validator(spec)
-            cls._VALUES = operator.attrgetter(*(f[0] for f in spec))
+            setattr(cls, "to_wire", _encoder(spec, cls.TAG))  # noqa: B010 (mypy: a method)
 
     def to_wire(self) -> bytes:
-        try:  # thread_packer() inlined: this is every message's encode
-            pack = _PACKERS.pack
-        except AttributeError:
-            pack = _new_packer()
-        packed: bytes = pack((SCHEMA_VERSION, self.TAG, *type(self)._VALUES(self)))
-        return packed
+        """[SCHEMA_VERSION, TAG, field, ...] packed with this thread's packer (each
+        message class has its own, `_encoder`)."""
+        raise NotImplementedError
 
     def to_wire_as(self, version: int) -> bytes:
         """This message as schema `version` (`OLDEST_LOG_VERSION` to `SCHEMA_VERSION`)

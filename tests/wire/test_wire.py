@@ -130,6 +130,8 @@ def test_round_trip(cls, data):
     w = m.to_wire()
     assert isinstance(w, bytes)
     assert len(w) <= MAX_MESSAGE_BYTES
+    # the class's generated encoder packs exactly the documented array
+    assert w == msgpack.packb(wire_list(m), use_bin_type=True)
     back = cls.from_wire(w)
     assert type(back) is cls
     assert back == m
