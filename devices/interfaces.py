@@ -7,6 +7,7 @@ floats (m, m/s, N).
 
 from __future__ import annotations
 
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -34,6 +35,13 @@ class _Device(ABC):
     def poll(self, t_ns: int) -> None:  # noqa: B027 - optional hook, no-op by default
         """Called once per control period before reading: drivers that need servicing
         (simulated physics, protocol I/O) do it here. Default: nothing."""
+
+    def io_threads(self) -> tuple[threading.Thread, ...]:
+        """The threads this driver started for its I/O (receiving and answering datagrams),
+        running while it is open: the servo raises these, and only these, to real-time
+        priority just below its own (`bridge.services.servo.raise_io_threads`). A thread
+        that may run for long without blocking does not belong here. Default: none."""
+        return ()
 
     def __enter__(self: _D) -> _D:
         self.open()

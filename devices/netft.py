@@ -466,6 +466,12 @@ class NetFTSensor(ForceSensor):
             f"no answer from Net F/T at {self.where}: port unreachable (nothing is listening there)"
         )
 
+    def io_threads(self) -> tuple[threading.Thread, ...]:
+        """Net F/T's receive thread, while open (it blocks on its socket between
+        datagrams)."""
+        t = self._thread
+        return () if t is None else (t,)
+
     def close(self) -> None:
         """Stop the stream (RDT command 0) and release the socket. Safe to call twice."""
         sock, self._sock = self._sock, None

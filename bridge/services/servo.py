@@ -354,21 +354,23 @@ def start_realtime_threads(start: Callable[[], object], rt_priority: int) -> str
     return sched
 
 
-def raise_io_threads(rt_priority: int) -> tuple[str, list[threading.Thread]]:
-    """The process's other Python threads at SCHED_FIFO `rt_priority`, on any CPU: in a
-    servo process those are the drivers' I/O threads, started when the devices opened
-    (FRI's receive-and-answer, Net F/T's receive), which block on their sockets between
-    datagrams. At normal priority they starve when the machine is loaded, and the servo
-    reads their last sample again (measured in `ammt demo` with the FRI and Net F/T
-    stand-ins and a test suite on both cores: 574-767 of about 6 700 periods with a repeated
-    position or force; in one run 1031 FRI answers over 50 ms late). What was applied, or
-    why not, and the threads raised (for `leave_realtime`)."""
+def raise_io_threads(
+    rt_priority: int, threads: Sequence[threading.Thread]
+) -> tuple[str, list[threading.Thread]]:
+    """The drivers' I/O threads (`devices.interfaces`' `io_threads()`: FRI's
+    receive-and-answer, Net F/T's receive, which block on their sockets between datagrams)
+    at SCHED_FIFO `rt_priority`, on any CPU; no other thread of the process. At normal
+    priority they starve when the machine is loaded, and the servo reads their last sample
+    again (measured in `ammt demo` with the FRI and Net F/T stand-ins and a test suite on
+    both cores: 574-767 of about 6 700 periods with a repeated position or force; in one run
+    1031 FRI answers over 50 ms late). What was applied, or why not, and the threads raised
+    (for `leave_realtime`)."""
     me = threading.get_ident()
     raised: list[str] = []
     refused: list[str] = []
     done: list[threading.Thread] = []
-    for t in threading.enumerate():
-        if t.ident == me or t.native_id is None or not t.is_alive():
+    for t in threads:
+        if t.ident == me or t.native_id is None or not t.is_alive() or t in done:
             continue
         try:
             os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(rt_priority))
@@ -864,9 +866,9 @@ class _ServoRole:
                 return False
             time.sleep(0.002)
 
-    def _realtime(self, loop: Any, loop_cfg: Any) -> None:
+    def _realtime(self, loop: Any, loop_cfg: Any, devices: Sequence[Any]) -> None:
         """gc collected, frozen and disabled (`run` turns it back on); then SCHED_FIFO and
-        the CPU as configured (`realtime`), the drivers' I/O threads one below it
+        the CPU as configured (`realtime`), the I/O threads of `devices` (open) one below it
         (`raise_io_threads`); the shorter spin when FIFO was granted. The
         collection comes first: a full collection at FIFO priority on the CPU the other
         servo runs on holds that servo off it for as long as it takes (one demo before this
@@ -881,7 +883,8 @@ class _ServoRole:
             loop.spin_ns = min(loop.spin_ns, int(loop_cfg.fifo_spin_us * 1e3))
             # just below the servo: it preempts them on its CPU, they preempt the rest
             if loop_cfg.servo_rt_priority >= 2:
-                said, self.io_threads = raise_io_threads(loop_cfg.servo_rt_priority - 1)
+                io = [t for d in devices for t in d.io_threads()]
+                said, self.io_threads = raise_io_threads(loop_cfg.servo_rt_priority - 1, io)
             else:
                 said = "not raised: no priority below the servo's 1"
             self.extras["io_threads"] = said
@@ -985,7 +988,7 @@ class MasterServo(_ServoRole):
             try:
                 self.write_status(READY)
                 if self._wait_go():
-                    self._realtime(self.loop, self.cfg.master)
+                    self._realtime(self.loop, self.cfg.master, [device])
                     self._write_extras()
                     device.enable_force(True)
                     try:
@@ -1211,7 +1214,7 @@ class SlaveServo(_ServoRole):
             try:
                 self.write_status(READY)
                 if self._wait_go():
-                    self._realtime(self.loop, self.cfg.slave)
+                    self._realtime(self.loop, self.cfg.slave, [robot, sensor])
                     self._write_extras()
                     try:
                         reason = self._loop(robot, sensor)

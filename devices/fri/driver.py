@@ -272,6 +272,12 @@ class FRIRobot(Robot):
                 f"no FRI controller message on {where} within {self.start_timeout_s:g} s{extra}"
             )
 
+    def io_threads(self) -> tuple[threading.Thread, ...]:
+        """FRI's receive-and-answer thread, while open (it blocks on its socket between
+        datagrams)."""
+        t = self._thread
+        return () if t is None else (t,)
+
     def close(self) -> None:
         """Hold, let the controller receive the held command, stop the thread, release the
         port. Safe to call twice."""

@@ -896,7 +896,11 @@ def test_close_holds_then_goes_quiet_and_frees_the_port():
         assert wait_until(lambda: robot.status()["commanding"])
         robot.command(tuple(np.array(robot.position()) + (0.0, 0.05, 0.0)))
         assert wait_until(lambda: sim.applied > 50)
+        # its receive-and-answer thread is the one the servo raises to real-time priority
+        (io,) = robot.io_threads()
+        assert io.is_alive() and io.name == f"fri-{robot.port}"
         robot.close()
+        assert robot.io_threads() == () and not io.is_alive()
         time.sleep(0.02)  # let the answers in flight arrive
         n = len(sim.answers_of())
         last = commands(sim.answers_of())[-1]

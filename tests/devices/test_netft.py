@@ -310,9 +310,14 @@ def _reads(s: NetFTSensor) -> bool:
 
 def test_close_stops_the_stream_and_is_safe_twice(sim):
     s = NetFTSensor(LOCAL, sim.port)
+    assert s.io_threads() == ()
     s.open()
     assert sim.streaming and sim.commands == [(CMD_START_REALTIME, 0)]
+    # its receive thread is the one the servo raises to real-time priority
+    (t,) = s.io_threads()
+    assert t.is_alive() and t.name.startswith("netft-")
     s.close()
+    assert s.io_threads() == () and not t.is_alive()
     assert sim.wait_command(CMD_STOP)
     assert wait_until(lambda: not sim.streaming)
     sent = sim.sent

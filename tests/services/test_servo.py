@@ -643,22 +643,26 @@ _IO_THREAD = (
 
 def test_a_servo_raises_its_drivers_io_threads_below_itself():
     """The drivers' I/O threads (FRI's answers, Net F/T's samples) at SCHED_FIFO one below
-    the servo, so the machine's load does not starve them; the calling thread is left as it
-    is (`realtime` sets it); `leave_realtime` puts them back once the loop is over. In a
-    child process."""
+    the servo, so the machine's load does not starve them; only the threads given (the
+    ones the drivers declare), not another thread of the process; the calling thread is
+    left as it is (`realtime` sets it), also when it is among them; `leave_realtime` puts
+    them back once the loop is over. In a child process."""
     out = _in_child(
         _IO_THREAD + "from bridge.services.servo import raise_io_threads\n"
         "t = threading.Thread(target=io, name='fri-30200'); t.start()\n"
+        "other = threading.Thread(target=io, name='worker'); other.start()\n"
         "from bridge.services.servo import leave_realtime\n"
-        "said, ids = raise_io_threads(69)\n"
+        "said, ids = raise_io_threads(69, [t, threading.current_thread(), t])\n"
         "raised = policy(t) == (os.SCHED_FIFO, 69) and ids == [t]\n"
+        "rest = policy(other)[0] == os.SCHED_OTHER\n"
         "caller = os.sched_getscheduler(0) == os.SCHED_OTHER\n"
         "leave_realtime(ids)  # the loop is over: they go back too\n"
-        "print(said, raised, caller, policy(t)[0] == os.SCHED_OTHER, sep='|')\n"
-        "go.set(); t.join()\n"
+        "print(said, raised, rest, caller, policy(t)[0] == os.SCHED_OTHER, sep='|')\n"
+        "go.set(); t.join(); other.join()\n"
         "leave_realtime(ids)  # a thread that is gone: nothing to do, no error\n"
+        "print(raise_io_threads(69, [t])[0])  # nor to raise\n"
     )
-    assert out == "SCHED_FIFO 69: fri-30200|True|True|True"
+    assert out == "SCHED_FIFO 69: fri-30200|True|True|True|True\nnone"
 
 
 def test_threads_started_at_sched_fifo_keep_it_and_the_caller_returns():
