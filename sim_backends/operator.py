@@ -589,7 +589,9 @@ def _tremor_gain(phi1: float, phi2: float, dt: float, k: float, b: float, m_hand
 class Operator(Protocol):
     """What the station needs of an operator. `diagonal_hand` operators also have
     `hand_stiffness` and `hand_damping` (the same on every axis) and are stepped with the
-    fused `SimHapticDevice.advance_held`; the others with `hand_force` + `advance`."""
+    fused `SimHapticDevice.advance_held`, those two and `hand_mass` read once, when the
+    station is built (a hand whose parameters change during a run is not diagonal); the
+    others with `hand_force` + `advance`."""
 
     phase: Phase
     p_hd: Vec3

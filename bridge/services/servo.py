@@ -875,6 +875,8 @@ class _ServoRole:
         order had the slave's loop 8.7 ms late as the master's servo started; none of four
         after)."""
         thread_packer()  # this thread's wire encoder made now, not in the first tick
+        # asked before the servo is at FIFO: a driver that fails here leaves nothing raised
+        io = [t for d in devices for t in d.io_threads()]
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -883,7 +885,6 @@ class _ServoRole:
             loop.spin_ns = min(loop.spin_ns, int(loop_cfg.fifo_spin_us * 1e3))
             # just below the servo: it preempts them on its CPU, they preempt the rest
             if loop_cfg.servo_rt_priority >= 2:
-                io = [t for d in devices for t in d.io_threads()]
                 said, self.io_threads = raise_io_threads(loop_cfg.servo_rt_priority - 1, io)
             else:
                 said = "not raised: no priority below the servo's 1"

@@ -217,16 +217,19 @@ def _encoder(spec: tuple[tuple[str, str, float, float], ...], tag: int) -> Calla
     equal to `msgpack.packb` of the fields."""
     reads = "".join(f"self.{name}, " for name, _, _, _ in spec)
     src = (
-        f"def to_wire(self, _version={SCHEMA_VERSION!r}, _tag={tag!r}):\n"
+        "def to_wire(self):\n"
         "    try:\n"
         "        pack = _PACKERS.pack\n"
         "    except AttributeError:\n"
         "        pack = _new_packer()\n"
-        f"    return pack((_version, _tag, {reads}))\n"
+        f"    return pack(({SCHEMA_VERSION!r}, {tag!r}, {reads}))\n"
     )
     scope: dict[str, object] = {"_PACKERS": _PACKERS, "_new_packer": _new_packer}
     exec(src, scope)  # noqa: S102 - source built above from our own SPEC, no input in it
-    return scope["to_wire"]  # type: ignore[return-value]
+    fn: Callable[..., bytes] = scope["to_wire"]  # type: ignore[assignment]
+    fn.__module__ = __name__
+    fn.__doc__ = _Wire.to_wire.__doc__
+    return fn
 
 
 class _Wire:
@@ -243,14 +246,19 @@ class _Wire:
 
     def __init_subclass__(cls, **kwargs: object) -> None:
         super().__init_subclass__(**kwargs)
-        spec = cls.__dict__.get("SPEC")
+        own = cls.__dict__
+        spec = own.get("SPEC")
         if spec is not None:
             cls._VALIDATE = _fast_validator(spec)
-            setattr(cls, "to_wire", _encoder(spec, cls.TAG))  # noqa: B010 (mypy: a method)
+        # a class of its own SPEC or TAG encodes with both, unless it writes its own encoder
+        if ("SPEC" in own or "TAG" in own) and "to_wire" not in own:
+            fn = _encoder(cls.SPEC, cls.TAG)
+            fn.__qualname__ = f"{cls.__qualname__}.to_wire"
+            setattr(cls, "to_wire", fn)  # noqa: B010 (mypy: a method)
 
     def to_wire(self) -> bytes:
-        """[SCHEMA_VERSION, TAG, field, ...] packed with this thread's packer (each
-        message class has its own, `_encoder`)."""
+        """[SCHEMA_VERSION, TAG, field, ...] in SPEC order, msgpack, packed with this
+        thread's packer (each message class has its own, generated: `_encoder`)."""
         raise NotImplementedError
 
     def to_wire_as(self, version: int) -> bytes:

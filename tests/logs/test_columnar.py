@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -28,7 +29,14 @@ from bridge.logs.columns import (
 )
 from bridge.logs.fastmcap import McapWriter
 from bridge.logs.reader import iter_ticks, read_log, scan_log, tick_columns
-from bridge.logs.session import TICK_BATCH_S, TICKS, SessionLog, WireBytes, tick_schema
+from bridge.logs.session import (
+    TICK_BATCH_ROWS,
+    TICK_BATCH_S,
+    TICKS,
+    SessionLog,
+    WireBytes,
+    tick_schema,
+)
 from bridge.logs.writer import Recorder
 from bridge.sim import SimConfig, simulate
 from bridge.wire.messages import MasterToSlave
@@ -121,6 +129,31 @@ def test_tick_batches_round_trip_exactly(tmp_path, threaded):
         md = m.metadata
         assert md["layout"] == LAYOUT and md["layout_version"] == "1"
         assert md["fields"].startswith("t_ns:int64,p_m:3xfloat64,v_m:3xfloat64,taken_seq:int64")
+
+
+def test_a_loop_faster_than_the_batch_span_closes_batches_by_row_count(tmp_path):
+    """`TICK_BATCH_ROWS` rows close a batch even within `TICK_BATCH_S` of log time (here
+    every row at the same time); the next row opens the next batch, and close writes the
+    open one: nothing lost, in order."""
+    path = tmp_path / "fast.mcap"
+    rec = Recorder(path, clock_offset_ns=0, threaded=False)
+    slog = SessionLog(rec, "master")
+    n = 2 * TICK_BATCH_ROWS + 808
+    add = slog.row_sink("/master/tick")
+    for i in range(n):
+        tk = dataclasses.replace(master_tick(i), t_ns=5_000, taken_seq=i)
+        if i % 2:
+            slog.tick("/master/tick", tk)  # both adders share the batch and its bounds
+        else:
+            add(*tk.row())
+    rec.close()
+    msgs, _, complete = read_log(path)
+    assert complete
+    batches = [m for m in msgs if m.topic == "/master/tick"]
+    cols = [decode_batch(TICKS["/master/tick"], m.data) for m in batches]
+    assert [len(c["t_ns"]) for c in cols] == [TICK_BATCH_ROWS, TICK_BATCH_ROWS, 808]
+    assert [m.sequence for m in batches] == [0, TICK_BATCH_ROWS, 2 * TICK_BATCH_ROWS]
+    assert np.concatenate([c["taken_seq"] for c in cols]).tolist() == list(range(n))
 
 
 def _batch_rows(slog: SessionLog, topic: str) -> list[bytes]:

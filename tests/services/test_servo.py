@@ -665,6 +665,59 @@ def test_a_servo_raises_its_drivers_io_threads_below_itself():
     assert out == "SCHED_FIFO 69: fri-30200|True|True|True|True\nnone"
 
 
+class _DeclaresThreads:
+    def __init__(self, *threads: threading.Thread | Exception) -> None:
+        self.threads = threads
+
+    def io_threads(self) -> tuple[threading.Thread, ...]:
+        if self.threads and isinstance(self.threads[0], Exception):
+            raise self.threads[0]
+        return self.threads  # type: ignore[return-value]
+
+
+def test_the_servo_raises_the_threads_its_devices_declare(monkeypatch):
+    """`_realtime` hands `raise_io_threads` the threads its devices' `io_threads()` name
+    (and no other), one below the servo's priority; it asks them before the servo goes to
+    SCHED_FIFO, so a driver that fails to answer leaves the servo as it was. With the
+    scheduler calls stubbed: the real ones are in the child-process tests above."""
+    import gc
+    from types import SimpleNamespace
+
+    calls: list[tuple] = []
+
+    def realtime(prio: int, cpu: int) -> dict[str, str]:
+        calls.append(("realtime", prio))
+        return {"sched": f"SCHED_FIFO {prio}"}
+
+    def raise_io(prio: int, threads) -> tuple[str, list[threading.Thread]]:
+        calls.append(("io", prio, list(threads)))
+        return "raised", list(threads)
+
+    monkeypatch.setattr(sv, "realtime", realtime)
+    monkeypatch.setattr(sv, "raise_io_threads", raise_io)
+    role = object.__new__(sv._ServoRole)
+    role.extras, role.io_threads = {}, []
+    cfg = SimpleNamespace(servo_rt_priority=70, servo_cpu=-1, fifo_spin_us=50.0)
+    fri, netft = threading.Thread(name="fri-1"), threading.Thread(name="netft-1")
+    was = gc.isenabled()
+    try:
+        devices = [_DeclaresThreads(fri), _DeclaresThreads(), _DeclaresThreads(netft)]
+        role._realtime(SimpleNamespace(spin_ns=400_000), cfg, devices)
+    finally:
+        gc.unfreeze()
+        if was:
+            gc.enable()
+    assert calls == [("realtime", 70), ("io", 69, [fri, netft])]
+    assert role.io_threads == [fri, netft] and role.extras["io_threads"] == "raised"
+    calls.clear()
+    with pytest.raises(DeviceError, match="gone"):
+        role._realtime(
+            SimpleNamespace(spin_ns=400_000), cfg, [_DeclaresThreads(DeviceError("gone"))]
+        )
+    assert calls == []  # never at FIFO
+    assert gc.isenabled() == was
+
+
 def test_threads_started_at_sched_fifo_keep_it_and_the_caller_returns():
     """`ammt standins` starts the simulated controller's and sensor's threads at SCHED_FIFO
     (they inherit it) and its main thread goes back to SCHED_OTHER; rt_priority 0 asks
