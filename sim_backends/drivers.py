@@ -31,6 +31,8 @@ from sim_backends.sensor import IdealForceSensor, SimForceSensor
 
 HAPTIC_SUBSTEP_NS = 250_000  # the simulator's 4 kHz
 ROBOT_SUBSTEP_NS = 1_000_000
+_SUBSTEP_S = HAPTIC_SUBSTEP_NS * 1e-9
+"""A full haptic sub-step in s: the same float as `step * 1e-9` for it."""
 
 SLAVES = ("iiwa", "ideal")
 """The simulated slaves: "iiwa", the 30 ms-lag position-controlled robot (`SimRobot`) with
@@ -120,6 +122,11 @@ class SimHapticStation(HapticDevice):
             return
         k_h, b_h, m_h = hand
         dev, op = self.device, self.operator
+        if t_ns - t == HAPTIC_SUBSTEP_NS and t < self.next_plan_ns:
+            # the simulator's every tick: one sub-step, no plan due (the loop below, unrolled)
+            dev.advance_held(_SUBSTEP_S, op.p_hd, k_h, b_h, m_h)
+            self.t_ns = t_ns
+            return
         while t < t_ns:
             step = t_ns - t
             if step > HAPTIC_SUBSTEP_NS:

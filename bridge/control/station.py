@@ -34,6 +34,7 @@ from bridge.control.tasks import NO_PHASE
 from bridge.wire.messages import MasterToSlave, SlaveToMaster, Vec3
 
 R = TypeVar("R")
+_NAN = math.nan  # `record` runs every period: a module constant, not an attribute lookup
 
 
 class _Record:
@@ -198,16 +199,20 @@ class MasterStation:
         c = self.ctrl
         model = c.model
         jump = c.jump
+        if msg is None:
+            seq = boot = -1
+        else:
+            seq, boot = msg.seq, msg.boot
         return make(
             t_ns,
             p_m,
             v_m,
-            -1 if msg is None else msg.seq,
-            -1 if msg is None else msg.boot,
+            seq,
+            boot,
             scale,
             c.f_m,
             c.f_md,
-            math.nan if jump is None else jump,
+            _NAN if jump is None else jump,
             int(c.mode),
             phase,
             window,
