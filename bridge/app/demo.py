@@ -679,6 +679,25 @@ def round_floats(obj: Any, digits: int = 6) -> Any:
     return obj
 
 
+def _accounting(name: str, sender: dict, inbox: dict) -> dict[str, int | None]:
+    """`name`'s messages that the receiver did not take, by where they went: sent before
+    the first one it accepted (a sender numbers its messages from 1), never accepted
+    between the first and the newest (`missing`: lost on the way, or `overtaken`: arrived
+    after a newer one), sent after the newest one it accepted. With every message
+    numbered, those three and the received add up to the sent. None where a summary lacks
+    the figure (a service of an older version, or nothing received)."""
+    first, newest = inbox.get("seq_first"), inbox.get("seq_newest")
+    sent_seq = sender.get("sent_seq")
+    return {
+        f"{name}_before_first_received": None if first is None else first - 1,
+        f"{name}_missing": inbox.get("missing"),
+        f"{name}_overtaken": inbox.get("overtaken"),
+        f"{name}_after_last_received": (
+            sent_seq - newest if newest is not None and sent_seq is not None else None
+        ),
+    }
+
+
 def merge_summaries(
     ms: dict,
     ss: dict,
@@ -752,6 +771,11 @@ def merge_summaries(
         "m2s_received": ss["m2s"]["received"],
         "s2m_sent": ss["sent"],
         "s2m_received": ms["s2m"]["received"],
+        # where the rest went: sent before the first one received (the slave sends from its
+        # start, before the master listens and pairs), lost on the way (or overtaken), sent
+        # after the newest one received (the demo stops the slave once the master exited)
+        **_accounting("m2s", ms, ss["m2s"]),
+        **_accounting("s2m", ss, ms["s2m"]),
     }
     out = round_floats(out)
     out["verdict"], out["verdict_reasons"] = timing_verdict(out, master_rate_hz)

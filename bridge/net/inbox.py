@@ -67,6 +67,11 @@ class Inbox(Generic[T]):
         self._delays = IntRing(keep)
         self._arrival_ns = IntRing(keep)
         self._arrival_seq = IntRing(keep)
+        self._seq_boot: int | None = None
+        self._seq_first = self._seq_newest = 0
+        self._seq_taken = 0
+        """The sequence numbers the current incarnation (boot) has had accepted: the first,
+        the newest, and how many advanced the newest (`stats`' `missing`)."""
         self.listeners: list[Callable[[T, int], None]] = []
         """Called with (message, arrival ns) for every accepted message (on Zenoh's
         thread)."""
@@ -96,6 +101,12 @@ class Inbox(Generic[T]):
                     self._latest_arrival = now
                 self.received += 1
                 self.last_arrival_ns = now
+                if msg.boot != self._seq_boot:
+                    self._seq_boot, self._seq_taken = msg.boot, 1
+                    self._seq_first = self._seq_newest = msg.seq
+                elif msg.seq > self._seq_newest:
+                    self._seq_newest = msg.seq
+                    self._seq_taken += 1
                 self._delays.append(now - msg.t_send_ns)
                 self._arrival_ns.append(now)
                 self._arrival_seq.append(msg.seq)
@@ -165,7 +176,16 @@ class Inbox(Generic[T]):
 
     def stats(self, window: int | None = STATS_WINDOW) -> dict:
         """Counters, and delay percentiles over the last `window` messages (None: all kept;
-        the services use that only at exit: it costs milliseconds on a long run)."""
+        the services use that only at exit: it costs milliseconds on a long run).
+
+        `seq_first` and `seq_newest`: the sequence numbers of the current incarnation's
+        first and newest accepted message (None before one); `missing`: how many numbers
+        between them were never accepted: lost on the way, or arrived after a newer one
+        (`overtaken`, counted apart from those dropped around pairing; a late duplicate
+        counts there too). Without duplicates, `missing` - `overtaken` is what the link
+        lost since the first message accepted.
+        A sender's `sent_seq` minus the receiver's `seq_newest` is what it sent after the
+        newest message received (in flight, or after the receiver stopped listening)."""
         d = self.delays_ms(window)
         p50, p99 = np.percentile(d, [50, 99]).tolist() if len(d) else (None, None)
         with self._lock:
@@ -174,8 +194,14 @@ class Inbox(Generic[T]):
                 "rejected": dict(self.rejected),
                 "rejected_total": sum(n for k, n in self.rejected.items() if k not in QUIET_KINDS),
                 "dropped_around_pairing": sum(
-                    n for k, n in self.rejected.items() if k in QUIET_KINDS
+                    n for k, n in self.rejected.items() if k in QUIET_KINDS and k != "overtaken"
                 ),
+                "overtaken": self.rejected.get("overtaken", 0),
                 "delay_ms_p50": p50,
                 "delay_ms_p99": p99,
+                "seq_first": None if self._seq_boot is None else self._seq_first,
+                "seq_newest": None if self._seq_boot is None else self._seq_newest,
+                "missing": None
+                if self._seq_boot is None
+                else self._seq_newest - self._seq_first + 1 - self._seq_taken,
             }

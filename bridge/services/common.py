@@ -154,6 +154,8 @@ class ServiceBase:
         )
         self._clock_logged_ns = 0
         self.sent = 0
+        self.sent_seq = 0
+        """The sequence number of the last message sent (0: none yet)."""
         self.state = "starting"
         self.endpoint: Endpoint | None = None
         self.last_pump: Any = None
@@ -237,6 +239,7 @@ class ServiceBase:
         if payload:
             ep.pump.submit(payload if self.tx_auth is None else self.tx_auth.sign(payload))
             self.sent += 1
+            self.sent_seq = seq
             if slog is not None:
                 slog.tx(self.tx_topic, now, payload, seq)
         if slog is not None:
@@ -258,6 +261,7 @@ class ServiceBase:
             "mode": self.ctrl.mode.name,
             "loop": self.loop.stats(**w),
             "sent": self.sent,
+            "sent_seq": self.sent_seq,
             self.inbox.name: self.inbox.stats(**w),
             "stale": self.ctrl.rejected_stale,
             "pairing": self.pairing_status(),

@@ -225,3 +225,32 @@ def test_a_late_second_on_a_virtual_machine_names_the_hosts_steal_time():
     worst["steal_ms"] = 0.0
     s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
     assert "steal" not in verdict_line(s)
+
+
+def test_the_summary_says_where_the_messages_not_received_went():
+    """Sent = before the first received + received + missing + after the newest received,
+    from the receiver's sequence numbers and the sender's last one; a summary without
+    them (an older service) gives None, not a wrong count."""
+    ms, ss = summaries()
+    ms.update(sent=8000, sent_seq=8000)
+    ss["m2s"].update(received=7990, seq_first=1, seq_newest=7995, missing=5)
+    ss.update(sent=4000, sent_seq=4000)
+    ms["s2m"].update(received=3500, seq_first=301, seq_newest=3850, missing=50, overtaken=20)
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert (s["m2s_before_first_received"], s["m2s_missing"], s["m2s_after_last_received"]) == (
+        0,
+        5,
+        5,
+    )
+    assert (s["s2m_before_first_received"], s["s2m_missing"], s["s2m_after_last_received"]) == (
+        300,
+        50,
+        150,
+    )
+    assert s["s2m_overtaken"] == 20 and s["m2s_overtaken"] is None  # (missing includes it)
+    for d in ("m2s", "s2m"):
+        parts = ("before_first_received", "received", "missing", "after_last_received")
+        assert sum(s[f"{d}_{p}"] for p in parts) == s[f"{d}_sent"]
+    old_ms, old_ss = summaries()
+    s = merge_summaries(old_ms, old_ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
+    assert s["s2m_missing"] is None and s["m2s_after_last_received"] is None

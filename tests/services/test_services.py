@@ -58,6 +58,18 @@ def test_demo_end_to_end_two_processes(tmp_path):
     assert s["mean_force_window_N"] > 3.0  # contact reached and held near 4 N
     assert 49.0 < s["delay_m2s_ms_p50"] < 60.0 and 49.0 < s["delay_s2m_ms_p50"] < 60.0
     assert s["rejected"] == 0
+    # every message numbered is accounted for, each direction: before the first received,
+    # received, missing between, after the newest (a row the servo's ring dropped is a
+    # number never sent; the links here lose nothing, the end of the run only)
+    ms_, ss_ = (
+        json.loads((tmp_path / r / "summary.json").read_text()) for r in ("master", "slave")
+    )
+    for d, sender in (("m2s", ms_), ("s2m", ss_)):
+        parts = [s[f"{d}_{k}"] for k in ("before_first_received", "received", "missing")]
+        total = sum(parts) + s[f"{d}_after_last_received"]
+        sent = s[f"{d}_sent"]
+        assert sent <= total <= sent + sender.get("ring_dropped", 0), (d, parts, s)
+    assert s["s2m_before_first_received"] > 0  # the slave sends while it waits to pair
     series = read_csv(tmp_path / "master" / "series.csv")
     assert series["f_e"].max() > 3.5
     # eq. (9)-(12) across the network, tick by tick from the master's log: at every
@@ -317,6 +329,18 @@ def test_link_shim_jitter_and_loss_through_zenoh(pair_factory, tmp_path):
     # the shim's 10 % within 5 SE from below; from above also what a loaded machine's
     # congestion drops (DROP congestion control) may add
     assert 0.1 - 5 * se < loss < 0.1 + 5 * se + 0.02, (loss, n_sent)
+    # the slave's own count says the same: of the numbers from its first message to its
+    # newest, those it never accepted (`missing`) less those that came after a newer one
+    # (the jitter reorders: `overtaken`) are the ones lost
+    m2s = pair.summary("slave")["m2s"]
+    span = m2s["seq_newest"] - m2s["seq_first"] + 1
+    assert m2s["received"] + m2s["missing"] == span  # every accepted one advanced the newest
+    rej = m2s["rejected"]
+    assert m2s["overtaken"] == rej["overtaken"] > 0, m2s  # apart from the pairing's drops
+    assert m2s["dropped_around_pairing"] == rej.get("unpaired", 0) + rej.get("before-pairing", 0)
+    lost = (m2s["missing"] - m2s["overtaken"]) / span
+    se_all = np.sqrt(0.1 * 0.9 / span)
+    assert 0.1 - 5 * se_all < lost < 0.1 + 5 * se_all + 0.02, (m2s, span)
     d = (a[:, 2] - a[:, 1]) * 1e-6
     q25, q50, q75 = np.percentile(d, [25, 50, 75])
     sigma = (q75 - q25) / 1.349  # the normal's std from its IQR

@@ -7,6 +7,7 @@ round trip and by every per-field reject below without editing this file.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import Counter
@@ -518,6 +519,29 @@ def test_inbox_counts_rejects_and_keeps_newest_valid(caplog):
         assert "m2s-test" in r.getMessage()
     kinds_warned = Counter(next(k for k in KINDS if f"({k}:" in r.getMessage()) for r in warned)
     assert kinds_warned == Counter(dict.fromkeys(KINDS, 1))
+
+
+def test_inbox_counts_the_sequence_numbers_it_never_accepted():
+    """`missing`: the numbers between the current incarnation's first and newest accepted
+    message that never were (lost, or arrived after a newer one); a new incarnation (boot)
+    starts the count over; nothing accepted yet: None."""
+    inbox: Inbox[MasterToSlave] = Inbox(MasterToSlave, "m2s-test", clock=VirtualClock())
+    st0 = inbox.stats()
+    assert (st0["seq_first"], st0["seq_newest"], st0["missing"]) == (None, None, None)
+
+    def send(seq: int, boot: int) -> None:
+        m = dataclasses.replace(valid(MasterToSlave), seq=seq, boot=boot)
+        inbox.on_sample(_sample(m.to_wire()))
+
+    for seq in (4, 5, 7, 6, 8, 12):  # 9-11 lost; 6 arrives after 7 (no peer filter here)
+        send(seq, boot=7)
+    st1 = inbox.stats()
+    assert inbox.received == 6  # 6 was accepted, but did not advance the newest
+    assert (st1["seq_first"], st1["seq_newest"], st1["missing"]) == (4, 12, 4)
+    for seq in (1, 2, 3):  # a restarted sender numbers from 1 again
+        send(seq, boot=8)
+    st2 = inbox.stats()
+    assert (st2["seq_first"], st2["seq_newest"], st2["missing"]) == (1, 3, 0)
 
 
 def test_inbox_rejects_other_message_types():

@@ -354,8 +354,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     elif summary:
         from bridge.app.demo import closing_lines
 
+        width = max(map(len, summary))
         for k, v in summary.items():
-            print(f"  {k:24s} {v}")
+            print(f"  {k:{width}s} {v}")
         print(f"logs and series in {out}", file=sys.stderr)
         for line in closing_lines(summary):  # the timing verdict last
             print(line, file=sys.stderr)
