@@ -18,6 +18,12 @@ speed drifts by tens of per cent between runs, so a figure measured another day 
 baseline. Both are timed alike, around the whole `simulate` call (set-up, metrics and,
 logged, closing the file included), after one warm-up call of each kind.
 
+It says first which simulator it times. Run from the checkout, the checkout's pure-Python
+modules; run by the interpreter of a regular install from outside the checkout
+(`cd /tmp && python ~/ammt/benchmarks/sim_speed.py`), the installed ones, compiled by mypyc
+where the install could (setup.py), and `--against` then times the installed ammt as
+"this" in its child processes too: `--against HEAD` is compiled against pure Python.
+
     python benchmarks/sim_speed.py [--repeat 5] [--no-logged] [--against e946e60]
 """
 
@@ -34,6 +40,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import bridge.sim.simulator as sim_module
 from bridge.sim import SimConfig, simulate
 from bridge.wire.units import NS_PER_S
 
@@ -108,15 +115,18 @@ def checkout(rev: str, into: Path) -> Path:
     return dest
 
 
-def time_revision(tree: Path, log: Path | None) -> tuple[float, float | None]:
-    """(no-log, logged) wall time of one `simulate` call each, by the code in `tree`."""
-    env = {**os.environ, "PYTHONPATH": str(tree)}
+def time_revision(tree: Path | None, log: Path | None) -> tuple[float, float | None]:
+    """(no-log, logged) wall time of one `simulate` call each, by the code in `tree`
+    (None: the installed ammt this interpreter imports, compiled or not)."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree)
     out = subprocess.run(
         [sys.executable, "-c", CHILD, json.dumps(CFG), str(log or "")],
         capture_output=True,
         text=True,
         env=env,
-        cwd=tree,
+        cwd=tree if tree is not None else tempfile.gettempdir(),
         check=False,
     )
     if out.returncode != 0:
@@ -136,6 +146,15 @@ def main() -> None:
     )
     args = ap.parse_args()
     cfg = CFG
+    # run from outside the checkout (python path/to/benchmarks/sim_speed.py) this times the
+    # installed ammt: a regular install's compiled modules (setup.py), this checkout's else
+    installed = not Path(sim_module.__file__).resolve().is_relative_to(HERE.parent)
+    compiled = Path(sim_module.__file__).suffix != ".py"
+    print(
+        f"simulator: {'compiled by mypyc' if compiled else 'pure Python'}"
+        f" ({'installed' if installed else 'this checkout'}: {sim_module.__file__})",
+        flush=True,
+    )
     sim_walls, bare_walls = [], []
     log_walls: list[float] = []
     tmp = tempfile.TemporaryDirectory()
@@ -161,7 +180,7 @@ def main() -> None:
             a, b = time_revision(tree, log)
             # this revision measured the same way: a child process of its own
             mine = Path(tmp.name) / f"ours{i}.mcap" if args.logged else None
-            c, d = time_revision(HERE.parent, mine)
+            c, d = time_revision(None if installed else HERE.parent, mine)
             theirs["no-log"].append(a)
             ours["no-log"].append(c)
             if b is not None and d is not None:
