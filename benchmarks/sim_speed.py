@@ -148,7 +148,7 @@ def main() -> None:
     cfg = CFG
     # run from outside the checkout (python path/to/benchmarks/sim_speed.py) this times the
     # installed ammt: a regular install's compiled modules (setup.py), this checkout's else
-    installed = not Path(sim_module.__file__).resolve().is_relative_to(HERE.parent)
+    installed = Path(sim_module.__file__).resolve().parents[2] != HERE.parent
     compiled = Path(sim_module.__file__).suffix != ".py"
     print(
         f"simulator: {'compiled by mypyc' if compiled else 'pure Python'}"
