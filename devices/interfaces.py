@@ -39,7 +39,7 @@ class _Device(ABC):
     def io_threads(self) -> tuple[threading.Thread, ...]:
         """The threads this driver started for its I/O (receiving and answering datagrams),
         running while it is open: the servo raises these, and only these, to real-time
-        priority just below its own (`bridge.services.servo.raise_io_threads`). A thread
+        priority just below its own (`bridge.services.realtime.raise_io_threads`). A thread
         that may run for long without blocking does not belong here. Default: none."""
         return ()
 

@@ -526,7 +526,10 @@ def run_demo(
             f"demo: a service failed (master exit {rc_master}, slave exit {rc_slave}); "
             f"logs in {out}"
         )
-    return (0 if ok else 1), summary
+        return 1, summary
+    failures = summary["failures"] = demo_failures(summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return (1 if failures else 0), summary
 
 
 def _demo_env(slave_config: str | Path | None, extra_slave: list[str] | None = None) -> str:
@@ -640,11 +643,15 @@ def closing_lines(summary: dict) -> list[str]:
     verdict (`verdict_line`)."""
     out = Path(summary.get("output") or ".")
     files = "series.csv, summary.json" + (", figure.png" if (out / "figure.png").exists() else "")
-    return [
+    lines = [
         f"demo: {files} in {out}",
         f"demo: the full report: {summary.get('report_command') or report_command(out)}",
         verdict_line(summary),
     ]
+    failures = summary.get("failures")
+    if failures:
+        lines.append("demo: FAILED: " + "; ".join(failures))
+    return lines
 
 
 def _g(v: float | None) -> str:
@@ -696,6 +703,68 @@ def _accounting(name: str, sender: dict, inbox: dict) -> dict[str, int | None]:
             sent_seq - newest if newest is not None and sent_seq is not None else None
         ),
     }
+
+
+def _pair_record(ms: dict, ss: dict) -> dict[str, Any]:
+    """Every pair loss (a side's arrival watchdog tripped after the pair had formed: the
+    peer silent for longer than its timeout), re-pair and stall of either side, over the
+    whole run. The slave's loss still open at its end is the master's stop, not a loss."""
+    losses = []
+    for side, s in (("master", ms), ("slave", ss)):
+        pl = s.get("pair_losses") or {}
+        losses += [(side, t, d) for t, d in pl.get("recent", [])]
+        if side == "master" and pl.get("open_s"):
+            losses.append((side, None, pl["open_s"]))
+    count = sum((s.get("pair_losses") or {}).get("count", 0) for s in (ms, ss)) + sum(
+        1 for side, t, _ in losses if t is None
+    )
+
+    def stalls(key: str) -> tuple[int, float]:
+        got = [
+            (s.get("servo") or {}).get("network_stalls", {})
+            if key == "network"
+            else s.get("servo_stalls") or {}
+            for s in (ms, ss)
+        ]
+        return sum(g.get("count", 0) for g in got), max(g.get("longest_s", 0.0) for g in got)
+
+    net, servo = stalls("network"), stalls("servo")
+    return {
+        "pair_losses": count,
+        "pair_loss_longest_s": max((d for _, _, d in losses), default=0.0),
+        "pair_loss_list": [
+            {"side": side, "t_s": t, "s": d} for side, t, d in sorted(losses, key=str)
+        ],
+        "re_pairs": max(0, ms.get("pairings", 1) - 1) + max(0, ss.get("pairings", 1) - 1),
+        "network_stalls": net[0],
+        "network_stall_longest_s": net[1],
+        "servo_stalls": servo[0],
+        "servo_stall_longest_s": servo[1],
+    }
+
+
+def _when(t_s: float | None) -> str:
+    return "at the end" if t_s is None else f"at t={t_s:g} s"
+
+
+def demo_failures(summary: dict) -> list[str]:
+    """Why a demo whose services both ended cleanly still did not show a working pair: its
+    task did not complete, or its pair was lost (each loss: the peer silent for longer than
+    the watchdog's timeout)."""
+    why = []
+    if not summary.get("task_completed"):
+        why.append("the task did not complete")
+    n = summary.get("pair_losses") or 0
+    if n:
+        where = ", ".join(
+            f"{x['side']} {_when(x['t_s'])} for {x['s']:g} s"
+            for x in (summary.get("pair_loss_list") or [])[:5]
+        )
+        why.append(
+            f"the pair was lost {n} time{'s' if n != 1 else ''} (longest "
+            f"{summary.get('pair_loss_longest_s', 0):g} s: {where})"
+        )
+    return why
 
 
 def merge_summaries(
@@ -776,6 +845,7 @@ def merge_summaries(
         # after the newest one received (the demo stops the slave once the master exited)
         **_accounting("m2s", ms, ss["m2s"]),
         **_accounting("s2m", ss, ms["s2m"]),
+        **_pair_record(ms, ss),
     }
     out = round_floats(out)
     out["verdict"], out["verdict_reasons"] = timing_verdict(out, master_rate_hz)

@@ -12,12 +12,15 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from bridge.net.endpoint import Endpoint
 from bridge.net.pairing import MESSAGE_RATE_CAP_HZ, PeerFilter, new_boot_id
+from bridge.services.stall import End, PeerLosses
 from bridge.wire.auth import Authenticator, PairKeyError, load_key
+from bridge.wire.clock import SHIFT_NS
 from bridge.wire.config import ConfigError
 from bridge.wire.timesync import ClockSync
 
@@ -162,6 +165,23 @@ class ServiceBase:
         """The egress shim of the last endpoint: its counters go into the summary."""
         self.rate_hz = rate_hz
         self.rec = self.slog = None
+        self.servo_report: dict = {}
+        """What the servo reported last (pid, scheduling, affinity, gc, why it ended)."""
+        self.servo_row: Callable[[tuple[Any, ...]], Any] | None = None
+        """Builds a ring row's records (the tick and its extras) from its values."""
+        self.pairings = 0
+        """Handshakes completed (more than one: the pair was lost and re-formed)."""
+        self.servo_stalls: dict[str, Any] = {}
+        """The servo's stalls as this process saw them (`Servo.stalls`)."""
+        self.losses = PeerLosses()
+        """The pair's losses, from the servo's rows (`_on_rows`)."""
+        self.end: End | None = None
+        """Why the run ended (`ended_by`); None while it runs or when it failed."""
+        self.max_age_ns = int(cfg.pairing.max_age_ms * 1e6)
+        self.unsent_stale = 0
+        """Messages not sent because they were older than `[pairing] max_age_ms` by the time
+        this process could send them (it was stalled): the peer would take them as
+        silence."""
 
     def run(self, stop) -> dict:
         """Open the log, run the service, close the log whatever happens (a device or
@@ -191,6 +211,17 @@ class ServiceBase:
 
     def _run(self, stop) -> dict:
         raise NotImplementedError
+
+    def ended_by(self, stop: threading.Event) -> End:
+        """Why the servo ended (its report), as the run's end."""
+        rep = self.servo_report
+        if stop.is_set():  # the servo was told to stop: its reason is "stopped by the network"
+            self.end = End("stop", "stopped by a signal")
+        else:
+            self.end = End(rep.get("end_kind") or "gone", str(rep.get("end", "the servo ended")))
+        log = logging.getLogger(f"ammt.{self.role}")
+        log.info("the servo ended: %s", self.end.why)
+        return self.end
 
     @staticmethod
     def _load_key(cfg: Any) -> bytes | None:
@@ -237,11 +268,14 @@ class ServiceBase:
         as the servo process hands it over (`bridge.services.servo`)."""
         slog = self.slog
         if payload:
-            ep.pump.submit(payload if self.tx_auth is None else self.tx_auth.sign(payload))
-            self.sent += 1
-            self.sent_seq = seq
-            if slog is not None:
-                slog.tx(self.tx_topic, now, payload, seq)
+            if time.monotonic_ns() + SHIFT_NS - now > self.max_age_ns:
+                self.unsent_stale += 1  # a backlog after a stall: the peer takes it as silence
+            else:
+                ep.pump.submit(payload if self.tx_auth is None else self.tx_auth.sign(payload))
+                self.sent += 1
+                self.sent_seq = seq
+                if slog is not None:
+                    slog.tx(self.tx_topic, now, payload, seq)
         if slog is not None:
             slog.tick(self.tick_topic, tick)
             if now - self._clock_logged_ns >= CLOCK_LOG_NS:
@@ -262,8 +296,12 @@ class ServiceBase:
             "loop": self.loop.stats(**w),
             "sent": self.sent,
             "sent_seq": self.sent_seq,
+            "unsent_stale": self.unsent_stale,
             self.inbox.name: self.inbox.stats(**w),
             "stale": self.ctrl.rejected_stale,
+            "pair_losses": self.losses.report(),
+            "pairings": self.pairings,
+            "servo_stalls": self.servo_stalls,
             "pairing": self.pairing_status(),
             "clock": dataclasses.asdict(self.clock.report(None if full else STATS_WINDOW)),
             "limits": self.ctrl.limit_counts(),
@@ -298,6 +336,28 @@ class ServiceBase:
                 w.writerow([f"{float(v):.9g}" for v in row])
         write_json(self.out / "summary.json", summary)
         return summary
+
+
+def final_line(summary: dict, end: End | None) -> str:
+    """A service's last line: how it ended and the run's verdict (every stall of either
+    process, pair loss, re-pair, watchdog event and missed period)."""
+    servo = summary.get("servo", {})
+    net = servo.get("network_stalls", {})
+    own = summary.get("servo_stalls", {})
+    losses = summary.get("pair_losses", {})
+    loop = summary.get("loop", {})
+    wd = summary.get("watchdog", {})
+    parts = [
+        f"network stalls {net.get('count', 0)} (longest {net.get('longest_s', 0):g} s)",
+        f"servo stalls {own.get('count', 0)} (longest {own.get('longest_s', 0):g} s)",
+        f"pair losses {losses.get('count', 0)} (longest {losses.get('longest_s', 0):g} s)",
+        f"re-pairs {max(0, summary.get('pairings', 0) - 1)}",
+        f"watchdog events {wd.get('events', 0)}",
+        f"overruns {loop.get('overruns', 0)}",
+    ]
+    head = "stopped cleanly" if end is not None and end.clean else "ended"
+    why = end.why if end is not None else "?"
+    return f"{head} ({why}): " + ", ".join(parts)
 
 
 def write_json(path: Path, obj: dict) -> None:

@@ -46,10 +46,18 @@ def _check_rate(
     check_number(name, value, MIN_RATE_HZ, hi, unit="Hz", hi_name=hi_name)
 
 
-ISOLATIONS = ("process", "thread")
+ISOLATIONS = ("process",)
+"""Where the loop runs: its own servo process. "thread" (the loop in the service's process,
+before issue 14) was removed: it had no user left but tests, and two copies of each loop
+(docs/architecture.md)."""
 
 
 def _check_servo(isolation: str, rt_priority: int, cpu: int) -> None:
+    if isolation == "thread":
+        raise ValueError(
+            'isolation = "thread" was removed: the loop always runs in its own servo process '
+            '(allowed: "process"; a device factory must be picklable, docs/architecture.md)'
+        )
     if isolation not in ISOLATIONS:
         raise ValueError(f"isolation = {show(isolation)}; allowed: {', '.join(ISOLATIONS)}")
     check_number("servo_rt_priority", rt_priority, 0, 99, integer=True)
@@ -71,10 +79,15 @@ class WatchdogConfig:
     """Master: the force ramps to zero over this long once the slave is silent."""
     resume_ms: float = 200.0
     """Master: the force ramps back up over this long when the slave returns."""
+    stall_limit_s: float = 60.0
+    """A stalled sibling process of this service (the network process or the servo: a
+    loaded machine, SIGSTOP) is silence: the loop fails safe and resumes when it is back.
+    Past this long the run ends, exit 1, with a line naming the stall."""
 
     def __post_init__(self) -> None:
         for k in ("timeout_ms", "ramp_ms", "resume_ms"):
             check_number(k, getattr(self, k), MIN_WATCHDOG_MS, MAX_WATCHDOG_MS, unit="ms")
+        check_number("stall_limit_s", self.stall_limit_s, 1.0, 86_400.0, unit="s")
 
     def make(self) -> ArrivalWatchdog:
         return ArrivalWatchdog(
@@ -102,16 +115,15 @@ class MasterLoopConfig:
     isolation: str = "process"
     """Where the haptic loop runs: "process", its own process (`bridge.services.servo`)
     that shares nothing with Zenoh's threads, the link shim and the recorder but a block of
-    shared memory; "thread", in the service's process (the old loop, kept to measure
-    against and for devices that cannot be handed to another process)."""
+    shared memory (the only choice left: `ISOLATIONS`)."""
     servo_rt_priority: int = 80
-    """isolation = "process": the servo process asks for SCHED_FIFO at this priority (1-99;
+    """The servo process asks for SCHED_FIFO at this priority (1-99;
     0: stay SCHED_OTHER). Refused without the privilege: the summary says so."""
     servo_cpu: int = -1
-    """isolation = "process": the CPU the servo process is pinned to; -1: the last CPU
+    """The CPU the servo process is pinned to; -1: the last CPU
     this process may use; -2: not pinned."""
     fifo_spin_us: float = 50.0
-    """isolation = "process" with SCHED_FIFO granted: the spin before each period (at most
+    """With SCHED_FIFO granted: the spin before each period (at most
     spin_us). A SCHED_FIFO task wakes within microseconds of its sleep's end, so a long
     spin only burns the CPU the network process needs (4 kHz, measured here: p99 lateness
     3-10 us with 20-400 us of spin, 63 % of a core at 400 us, 33 % at 50 us)."""
@@ -137,8 +149,8 @@ class SlaveLoopConfig:
     spin_us: float = 200.0
     """As the master's; the robot's controller interpolates, so less precision is needed."""
     isolation: str = "process"
-    """As the master's: "process", the loop (robot, sensor, `SlaveStation`) in a servo
-    process of its own; "thread", in the service's process."""
+    """As the master's: the loop (robot, sensor, `SlaveStation`) in a servo process of its
+    own."""
     servo_rt_priority: int = 70
     """As the master's; below the master's 80, so that on one machine the haptic loop
     preempts the robot's."""

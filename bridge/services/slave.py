@@ -1,13 +1,11 @@
 """The slave service: the robot's control loop on the wall clock.
 
-Each period: poll the robot and the sensor, take the newest master message, step
-`SlaveController` (the simulator's object, unchanged) and command the robot, then send the
-slave's state to the master through the egress link shim. When the master falls silent
-(no arrival for the watchdog timeout) the robot holds where it is until messages return.
-
-`[slave] isolation`: "process" (default) runs that loop in a servo process of its own
-(`bridge.services.servo`, the master's machinery), "thread" in this process beside Zenoh,
-the shim and the recorder, as before issue 14.
+The control loop (poll the robot and the sensor, take the newest master message,
+`SlaveStation.tick`, command the robot, the slave's state to the master) runs in a servo
+process of its own (`bridge.services.slave_servo`); this process keeps Zenoh, the inbox, the
+pairing server, telemetry, the link shim, signing, the recorder and the summary
+(`bridge.services.servo`). When the master falls silent (no arrival for the watchdog
+timeout) the robot holds where it is until messages return.
 """
 
 from __future__ import annotations
@@ -25,11 +23,12 @@ from bridge.net.pairing import PairingServer
 from bridge.net.transport import control_publisher
 from bridge.services.common import ServiceBase
 from bridge.services.config import SlaveServiceConfig
-from bridge.services.servo import STATE_NAMES, LoopView, Servo, ServoError, slave_layout
+from bridge.services.servo import STATE_NAMES, LoopView, Servo, ServoError
+from bridge.services.slave_servo import SlaveServoStatus, slave_layout
 from bridge.services.spool import RowSpool
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
 from bridge.wire.units import F_TARGET
-from devices.interfaces import ForceSensor, Robot, SlaveReadings
+from devices.interfaces import ForceSensor, Robot
 
 log = logging.getLogger("ammt.slave")
 
@@ -67,8 +66,7 @@ class SlaveService(ServiceBase):
         )
         self.telemetry_sent = 0
         self.servo: Servo | None = None
-        self.servo_report: dict = {}
-        self._servo_status: tuple | None = None
+        self._servo_status: SlaveServoStatus | None = None
         self._rows_seen = 0
         self._was_holding = False
         self.repeated_samples = 0
@@ -89,11 +87,10 @@ class SlaveService(ServiceBase):
                 "repeated_samples": self.repeated_samples,
                 "t0_ns": self.t0_ns,
                 "pair_refused": dict(self.pairing.refused) if self.pairing else {},
-                "isolation": self.cfg.slave.isolation,
+                "isolation": "process",
             }
         )
-        if self.cfg.slave.isolation == "process":
-            self._servo_overlay(out)
+        self._servo_overlay(out)
         return out
 
     def _servo_overlay(self, out: dict) -> None:
@@ -110,17 +107,17 @@ class SlaveService(ServiceBase):
 
             out.update(
                 {
-                    "servo_state": STATE_NAMES[int(v[0])],
-                    "f_e": v[1],
-                    "k": v[2],
-                    "segment": v[3],
-                    "episode": v[4],
-                    "holding": bool(v[5]),
-                    "mode": SlaveMode(int(v[6])).name,
-                    "watchdog": {"tripped": bool(v[8]), "events": v[9], "scale": v[10]},
-                    "stale": v[11],
-                    "t0_ns": v[12] or None,
-                    "ring_dropped": v[15],
+                    "servo_state": STATE_NAMES[v.state],
+                    "f_e": v.f_e,
+                    "k": v.k,
+                    "segment": v.segment,
+                    "episode": v.episode,
+                    "holding": v.holding,
+                    "mode": SlaveMode(v.mode).name,
+                    "watchdog": {"tripped": v.tripped, "events": v.events, "scale": v.scale},
+                    "stale": v.stale,
+                    "t0_ns": v.t0_ns or None,
+                    "ring_dropped": v.dropped,
                 }
             )
         rep = dict(self.servo_report)
@@ -131,74 +128,23 @@ class SlaveService(ServiceBase):
     def _master_tripped(self) -> bool:
         if self.servo is not None:
             v = self.servo.status()
-            return bool(v[8]) if v is not None else False
+            return bool(v.tripped) if v is not None else False
         return self.wd.tripped
 
     def _next_seq(self) -> int:
         if self.servo is not None:
             v = self.servo.status()
             if v is not None:
-                return int(v[7]) + 1
+                return int(v.seq) + 1
         return self.ctrl.seq + 1
 
     def _on_paired(self, boot: int, next_seq: int) -> None:
         self.inbox.pair(boot, next_seq)
+        self.pairings += 1
         if self.servo is not None:
             self.servo.clear()
 
     def _run(self, stop: threading.Event) -> dict:
-        if self.cfg.slave.isolation == "process":
-            return self._run_process(stop)
-        cfg = self.cfg
-        robot, sensor = self.make_devices()
-        try:
-            with Endpoint(
-                self.role,
-                cfg.transport,
-                f"ammt/{cfg.transport.pair}/s2m/state",
-                cfg.link,
-                self.status,
-                seed=cfg.sim.seed + 1,
-            ) as ep:
-                self.endpoint = ep
-                self.last_pump = ep.pump
-                ep.refuse_if_running("slave")
-                tele = control_publisher(ep.session, ep.keys.telemetry)
-                self.pairing = PairingServer(
-                    ep.session,
-                    ep.keys.root,
-                    self.boot,
-                    cfg.control.scheme.value,
-                    self.params_digest,
-                    peer_alive=lambda: not self._master_tripped(),
-                    on_paired=self._on_paired,
-                    next_seq=self._next_seq,
-                    auth_request=self.auth("pair-request"),
-                    auth_reply=self.auth("pair-reply"),
-                )
-                try:
-                    ep.subscribe(ep.keys.m2s, self.inbox.on_sample)
-                    self._watch_master(ep)
-                    with robot, sensor:
-                        try:
-                            self._loop(robot, sensor, ep, tele, stop)
-                        finally:
-                            robot.hold()
-                            if self._silent_since is not None:  # its line not logged yet
-                                self._log_silent(cfg.watchdog.timeout_ms)
-                                self._silent_since = None
-                finally:
-                    self.pairing.undeclare()
-                    tele.undeclare()
-                    sub = getattr(self, "_master_token_sub", None)
-                    if sub is not None:
-                        sub.undeclare()
-                    self.endpoint = None
-        finally:
-            self.state = "stopped"
-        return self.finish()
-
-    def _run_process(self, stop: threading.Event) -> dict:
         """The run with the loop in the servo process: start it (it opens the robot and the
         sensor), then Zenoh and the pairing server, go; then relay messages in and records
         out (and send telemetry) until the servo ends."""
@@ -206,6 +152,7 @@ class SlaveService(ServiceBase):
         servo = self.servo = Servo(
             "slave", slave_layout(), cfg, self.boot, self.make_devices, self._on_rows
         )
+        self.servo_row = servo.ch.row.build
         view = self.loop = LoopView(cfg.slave.rate_hz)  # type: ignore[assignment]
         self.inbox.listeners.append(servo.offer)
         self._tele_every = max(1, int(round(cfg.slave.rate_hz / cfg.slave.telemetry_hz)))
@@ -251,7 +198,10 @@ class SlaveService(ServiceBase):
                         servo.pid,
                         ep.pump.settings.as_dict(),
                     )
-                    servo.wait(stop, idle=view.sample_steal)
+                    try:
+                        servo.wait(stop, idle=view.sample_steal)
+                    finally:
+                        self.servo_stalls = servo.stalls.report()
                     if self._silent_since is not None:  # its line not logged yet
                         self._log_silent(cfg.watchdog.timeout_ms)
                         self._silent_since = None
@@ -265,7 +215,7 @@ class SlaveService(ServiceBase):
             self._servo_overlay({})
             if servo.error is not None:
                 raise ServoError(servo.error)
-            log.info("the servo ended: %s", self.servo_report.get("end", "?"))
+            self.ended_by(stop)
         finally:
             self.state = "stopped"
             self._servo_overlay({})
@@ -278,33 +228,22 @@ class SlaveService(ServiceBase):
         """The servo's rows (on the drain thread): sign, submit and log each period's
         message, log its tick record, log the master's silence, send telemetry, keep the
         series."""
-        from bridge.control.station import SlaveTick
-
         cfg = self.cfg
         ep = self.endpoint
         n = cfg.control.normal
+        build = self.servo_row
+        assert build is not None
+        losses = self.losses
         t_ns, late, over = [], [], []
         for vals, payload in rows:
-            t = vals[0]
-            tk = SlaveTick(
-                t,
-                vals[1:4],
-                vals[4],
-                vals[5],
-                vals[6],
-                vals[7],
-                vals[8:11],
-                vals[11],
-                vals[12],
-                vals[13],
-                vals[14],
-                vals[15],
-            )
+            tk, ex = build(vals)
+            t = tk.t_ns
+            losses.step(t, ex.peer_silent)
             if self._rows_seen == 0:  # the box is around where the robot started
                 self.t0_ns = t
                 self.log_limits(cfg.limits.make(self.f_target, tk.p_s, n), tk.p_s)
             if ep is not None:
-                self.publish_encoded(ep, t, tk, payload, vals[18])
+                self.publish_encoded(ep, t, tk, payload, ex.sent_seq)
             if tk.holding:
                 if not self._was_holding:
                     self._silent_since = t
@@ -336,8 +275,8 @@ class SlaveService(ServiceBase):
             )
             self._rows_seen += 1
             t_ns.append(t)
-            late.append(vals[16])
-            over.append(vals[17])
+            late.append(ex.lateness_ns)
+            over.append(ex.overruns)
         self.loop.add(t_ns, late, over)  # type: ignore[attr-defined]
 
     def _telemetry(self, now: int, tk) -> None:
@@ -350,7 +289,7 @@ class SlaveService(ServiceBase):
             ls["rate_hz"],
             ls.get("lateness_us_p99", 0.0),
             stats["rejected_total"],
-            tk.holding if v is None else bool(v[8]),
+            tk.holding if v is None else bool(v.tripped),
             stats["delay_ms_p50"] or 0.0,
             self.boot,
         )
@@ -385,105 +324,6 @@ class SlaveService(ServiceBase):
             log.info("master stopped (its liveliness token is gone): holding position")
         else:
             log.warning("master silent for %g ms: holding position", timeout_ms)
-
-    def _loop(
-        self, robot: Robot, sensor: ForceSensor, ep: Endpoint, tele, stop: threading.Event
-    ) -> None:
-        cfg = self.cfg
-        st, wd, inbox, loop = self.station, self.wd, self.inbox, self.loop
-        n = cfg.control.normal
-        tele_every = max(1, int(round(cfg.slave.rate_hz / cfg.slave.telemetry_hz)))
-        tele_auth = self.auth("telemetry")
-        dur_ns = int(cfg.slave.duration_s * 1e9)
-        slog = self.slog
-        if slog is not None:
-            slog.rec.metadata("link", ep.pump.settings.as_dict())
-        readings = SlaveReadings(robot, sensor)
-        i = 0
-        t0 = None
-        self.state = "running"
-        log.info(
-            "ready on ammt/%s (%s, %g Hz, link %s)",
-            cfg.transport.pair,
-            cfg.control.scheme.value,
-            cfg.slave.rate_hz,
-            ep.pump.settings.as_dict(),
-        )
-        while not stop.is_set():
-            now = loop.wait()
-            if t0 is None:
-                t0 = self.t0_ns = now
-            robot.poll(now)
-            sensor.poll(now)
-            if i == 0:  # the workspace box is around where the robot starts
-                p0 = robot.position()
-                limits = cfg.limits.make(self.f_target, p0, n)
-                self.ctrl.set_limits(limits, p0)
-                self.log_limits(limits, p0)
-            msg = inbox.take()
-            wd.step(now, inbox.last_arrival_ns)
-            was_holding = st.holding
-            p_s, f, fresh = readings()
-            tk = st.tick(
-                now,
-                p_s,
-                along(n, f),
-                msg,
-                master_silent=wd.tripped,
-                arrival_ns=inbox.taken_arrival_ns,
-                fresh=fresh,
-            )
-            self.repeated_samples += not tk.fresh
-            if tk.holding:
-                if not was_holding:
-                    self._silent_since = now
-                    robot.hold()
-                if self._silent_since is not None and (
-                    self.master_left or now - self._silent_since >= self.SILENT_LOG_DELAY_NS
-                ):
-                    self._log_silent(cfg.watchdog.timeout_ms)
-                    self._silent_since = None
-            else:
-                if was_holding:
-                    if self._silent_since is not None:
-                        self._log_silent(cfg.watchdog.timeout_ms)
-                        self._silent_since = None
-                    log.info("master is back")
-                robot.command(tk.x_sd)
-            self.publish(ep, now, tk)
-            if i % tele_every == 0:
-                stats = self.inbox.stats()
-                ls = loop.stats()
-                t_msg = SlaveTelemetry(
-                    self.telemetry_sent + 1,
-                    now,
-                    ls["rate_hz"],
-                    ls.get("lateness_us_p99", 0.0),
-                    stats["rejected_total"],
-                    wd.tripped,
-                    stats["delay_ms_p50"] or 0.0,
-                    self.boot,
-                )
-                payload = t_msg.to_wire()
-                tele.put(payload if tele_auth is None else tele_auth.sign(payload))
-                self.telemetry_sent += 1
-                if slog is not None:
-                    slog.tx("/s2m/telemetry", now, payload, t_msg.seq)
-            self.rows.append(
-                (
-                    (now - t0) * 1e-9,
-                    along(n, tk.p_s),
-                    along(n, tk.x_sd),
-                    tk.f_e,
-                    tk.mode,
-                    tk.k,
-                    tk.segment,
-                    tk.holding,
-                )
-            )
-            i += 1
-            if dur_ns and now - t0 >= dur_ns:
-                break
 
     def finish(self) -> dict:
         return self.write_outputs(self.status(full=True), COLUMNS, self.rows.array())

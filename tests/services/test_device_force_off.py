@@ -1,11 +1,13 @@
 """A haptic device that turns its forces off by itself (the force button, its firmware
 watchdog) in the middle of contact: the operator feels nothing from then on, so the master
-must command the slave no force either. Master and slave services in this process, the
-slave on the simulated robot, the master on the simulated device wrapped so that its forces
-go off after a few seconds."""
+must command the slave no force either. Master and slave services in this process (their
+loops in servo processes), the slave on the simulated robot, the master on the simulated
+device wrapped so that its forces go off when the test writes a file."""
 
 from __future__ import annotations
 
+import functools
+import os
 import threading
 import time
 
@@ -22,11 +24,17 @@ pytestmark = pytest.mark.slow
 
 
 class ForcesGoOff:
-    """The simulated device, whose forces go off (and stay off) once `off` is set."""
+    """The simulated device, whose forces go off (and stay off) once the file `flag`
+    exists (the device lives in the servo process: the test reaches it through a file)."""
 
-    def __init__(self, inner) -> None:
+    def __init__(self, inner, flag: str) -> None:
         self.inner = inner
-        self.off = threading.Event()
+        self.flag = flag
+        self._off = False
+
+    def _is_off(self) -> bool:
+        self._off = self._off or os.path.exists(self.flag)
+        return self._off
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
@@ -40,10 +48,14 @@ class ForcesGoOff:
 
     @property
     def forces_enabled(self) -> bool:
-        return not self.off.is_set()
+        return not self._is_off()
 
     def set_force(self, f) -> None:
-        self.inner.set_force((0.0, 0.0, 0.0) if self.off.is_set() else f)
+        self.inner.set_force((0.0, 0.0, 0.0) if self._is_off() else f)
+
+
+def make_forces_go_off(m_cfg: MasterServiceConfig, flag: str) -> ForcesGoOff:
+    return ForcesGoOff(registry.make_haptic(m_cfg.device, registry.sim_context(m_cfg)), flag)
 
 
 def test_a_device_side_force_off_commands_the_slave_no_force(tmp_path):
@@ -57,7 +69,6 @@ def test_a_device_side_force_off_commands_the_slave_no_force(tmp_path):
         {
             **overrides,
             "transport": {"pair": pair, "listen": [ep]},
-            "slave": {"isolation": "thread"},  # its factory is a lambda: not for a spawn
         },
     )
     m_cfg = registry.load_config(
@@ -66,19 +77,20 @@ def test_a_device_side_force_off_commands_the_slave_no_force(tmp_path):
         {
             **overrides,
             "transport": {"pair": pair, "connect": [ep]},
-            # the wrapped device is made here (an Event in it): it stays in this process
-            "master": {"duration_s": 14.0, "isolation": "thread"},
+            "master": {"duration_s": 14.0},
         },
     )
-    dev = ForcesGoOff(registry.make_haptic(m_cfg.device, registry.sim_context(m_cfg)))
+    flag = tmp_path / "forces-off"
     slave = SlaveService(
         s_cfg,
-        lambda: registry.make_robot_and_sensor(
-            s_cfg.robot, s_cfg.sensor, registry.sim_context(s_cfg)
+        functools.partial(
+            registry.make_robot_and_sensor, s_cfg.robot, s_cfg.sensor, registry.sim_context(s_cfg)
         ),
         out=tmp_path / "slave",
     )
-    master = MasterService(m_cfg, lambda: dev, out=tmp_path / "master")
+    master = MasterService(
+        m_cfg, functools.partial(make_forces_go_off, m_cfg, str(flag)), out=tmp_path / "master"
+    )
     stop_s, stop_m = threading.Event(), threading.Event()
     results: dict = {}
     ts = threading.Thread(target=lambda: results.update(slave=slave.run(stop_s)))
@@ -91,13 +103,13 @@ def test_a_device_side_force_off_commands_the_slave_no_force(tmp_path):
         tm = threading.Thread(target=lambda: results.update(master=master.run(stop_m)))
         tm.start()
         t_end = time.monotonic() + 40
-        while not (master.state == "running" and master.ctrl.f_md > 3.0):  # pressing
+        while not (master.state == "running" and master.status()["f_md"] > 3.0):  # pressing
             assert time.monotonic() < t_end and tm.is_alive()
             time.sleep(0.02)
-        dev.off.set()
+        flag.touch()
         t_off = time.monotonic()
         time.sleep(1.5)
-        f_e_after = slave.ctrl.f_e
+        f_e_after = slave.status()["f_e"]
         stop_m.set()
         tm.join(20)
         assert not tm.is_alive()

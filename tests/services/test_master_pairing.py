@@ -19,7 +19,7 @@ def test_each_retry_names_the_next_sequence_number_as_of_its_sending(monkeypatch
     cfg = registry.load_config(
         MasterServiceConfig,
         None,
-        {"transport": {"pair": "retry"}, "master": {"isolation": "thread"}},
+        {"transport": {"pair": "retry"}},
     )
     m = MasterService(cfg, lambda: None, out=tmp_path / "master")  # type: ignore[arg-type,return-value]
     named: list[int] = []

@@ -10,7 +10,9 @@ their start times (`t0_ns` in the summaries)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import signal
 import time
 
@@ -131,23 +133,103 @@ def test_a_two_second_one_way_cut(pair_factory, direction):
     assert m["task_completed"], m
 
 
+def long_hold(pair_factory, tmp_path, **kw) -> Pair:
+    """A pair whose simulated operator holds the press for a minute and that runs until it
+    is stopped (`[subject] hold_s`, `[master] duration_s = 0`)."""
+    cfg = tmp_path / "long-hold.toml"
+    cfg.write_text("[subject]\nhold_s = 60.0\n[master]\nstop_when_done = false\n")
+    pair = pair_factory(delay_ms=20.0, duration_s=0.0, extra_master=["-c", str(cfg)], **kw)
+    pair.start_slave()
+    pair.start_master()
+    pair.wait_master_state(lambda s: s["f_m"] > 2.5, 30, "contact")
+    time.sleep(1.0)  # into the hold
+    return pair
+
+
+def final_line(log) -> str:
+    lines = [x for x in log.read_text().splitlines() if "stopped cleanly" in x or " ended " in x]
+    assert lines, log.read_text()[-2000:]
+    return lines[-1]
+
+
 @pytest.mark.parametrize(
-    "role,stall_s", [("slave", 0.5), ("slave", 3.0), ("master", 0.5), ("master", 3.0)]
+    "role,stall_s", [("slave", 3.0), ("master", 3.0), ("slave", 10.0), ("master", 10.0)]
 )
-def test_a_stalled_process(pair_factory, role, stall_s):
-    """Measured before, SIGSTOP of the slave: 6.7 N (0.5 s) and 8.0 N (3 s) on resume."""
-    pair = start(pair_factory, duration_s=20.0)
+def test_a_stalled_network_process_is_silence_then_the_pair_presses_again(
+    pair_factory, tmp_path, role, stall_s
+):
+    """SIGSTOP of a service's network process (its servo runs on): the other side and its
+    own servo see silence and fail safe (the master's force ramps to zero, the slave
+    holds); after SIGCONT the pair re-forms and presses again within 2 s, nothing is
+    restarted, the services end when asked with exit 0, and their final lines name the
+    stall. Measured before: the servos ended themselves 0.6 s into the stall and the run
+    ended "cleanly"."""
+    pair = long_hold(pair_factory, tmp_path)
     proc = pair.slave if role == "slave" else pair.master
+    assert proc is not None
     os.kill(proc.pid, signal.SIGSTOP)
     time.sleep(stall_s)
     os.kill(proc.pid, signal.SIGCONT)
-    m = finish(pair)
-    check(pair, f"SIGSTOP {role} {stall_s} s")
-    assert m["max_force_jump_N"] < 1e-9
-    if stall_s < 0.6:
-        # the press goes on (after 3 s the servos have stopped: the network process was
-        # silent for longer than they wait, 600 ms)
-        assert m["task_completed"], m
+    t_cont = time.monotonic()
+    time.sleep(4.0)  # pressing again, then a while of it
+    assert pair.master is not None and pair.master.poll() is None  # neither side ended
+    assert pair.slave is not None and pair.slave.poll() is None
+    assert pair.stop("master") == 0
+    assert pair.stop("slave") == 0
+    ms = pair.summary("master")
+    m = series(pair.tmp / "master" / "series.csv")
+    t_m = m["t_s"] + ms["t0_ns"] * 1e-9
+    # during the stall the operator felt nothing (the master's scale ramped to zero) ...
+    stalled = (t_m > t_cont - stall_s + 0.5) & (t_m < t_cont - 0.2)
+    assert stalled.any() and m["watchdog_scale"][stalled].max() == 0.0
+    # ... and once it was over, the press again: the rendered force back above 2.5 N
+    again = np.flatnonzero((t_m > t_cont) & (m["f_m"] > 2.5) & (m["watchdog_scale"] == 1.0))
+    assert len(again), "the master never pressed again"
+    resumed_s = t_m[again[0]] - t_cont
+    print(f"SIGSTOP {role} network {stall_s} s: pressing again {resumed_s:.2f} s after SIGCONT")
+    assert resumed_s < 2.0
+    check(pair, f"SIGSTOP {role} network {stall_s} s")
+    # the stalled side's servo saw its network process stall, the other side lost the pair;
+    # both final lines say so
+    own = final_line(pair.tmp / f"{role}{'1' if role == 'slave' else ''}.log")
+    got = re.search(r"network stalls (\d+) \(longest ([\d.]+) s\)", own)
+    assert got and int(got[1]) >= 1 and float(got[2]) > 0.8 * stall_s, own
+    other = final_line(pair.tmp / ("master.log" if role == "slave" else "slave1.log"))
+    got = re.search(r"pair losses (\d+) \(longest ([\d.]+) s\)", other)
+    assert got and int(got[1]) >= 1 and float(got[2]) > 0.8 * stall_s, other
+
+
+def test_a_network_stall_past_the_bound_ends_the_service_with_exit_1(pair_factory, tmp_path):
+    cfg = tmp_path / "bound.toml"
+    cfg.write_text("[watchdog]\nstall_limit_s = 2.0\n")
+    pair = long_hold(pair_factory, tmp_path, extra_slave=["-c", str(cfg)])
+    assert pair.slave is not None
+    os.kill(pair.slave.pid, signal.SIGSTOP)
+    time.sleep(4.0)
+    os.kill(pair.slave.pid, signal.SIGCONT)
+    assert pair.slave.wait(30) == 1
+    line = final_line(pair.tmp / "slave1.log")
+    assert "ended (the network process was stalled for" in line, line
+    assert "stall_limit_s = 2" in line, line
+    assert pair.stop("master") == 0  # the master holds on, its slave silent
+
+
+def test_a_servo_stall_past_the_bound_ends_the_service_with_exit_1(pair_factory, tmp_path):
+    cfg = tmp_path / "bound.toml"
+    cfg.write_text("[watchdog]\nstall_limit_s = 2.0\n")
+    pair = long_hold(pair_factory, tmp_path, extra_slave=["-c", str(cfg)])
+    st = pair.status("slave")
+    assert st is not None
+    servo = st["servo"]["pid"]
+    os.kill(servo, signal.SIGSTOP)
+    try:
+        assert pair.slave is not None and pair.slave.wait(30) == 1
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(servo, signal.SIGCONT)
+    log = (pair.tmp / "slave1.log").read_text()
+    assert "the servo process was stalled for" in log and "stall_limit_s = 2" in log, log[-2000:]
+    assert pair.stop("master") == 0
 
 
 def test_bursty_loss(pair_factory):

@@ -21,8 +21,11 @@ import numpy as np
 import pytest
 
 from bridge.services import servo as sv
+from bridge.services import servo_proc, shm
 from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
 from bridge.services.loop import LoopStats
+from bridge.services.master_servo import master_layout
+from bridge.services.slave_servo import SlaveRowExtras, slave_layout
 from bridge.wire.messages import MasterToSlave, SlaveToMaster
 from devices.interfaces import DeviceError, ForceSensor, HapticDevice, Robot
 
@@ -35,18 +38,18 @@ SLAVE_BOOT = 77
 
 def test_seqlock_round_trip_and_a_writer_stopped_mid_write():
     buf = memoryview(bytearray(64))
-    a = sv.Seqlock(buf, 0, "qd")
+    a = shm.Seqlock(buf, 0, "qd")
     assert a.read() == (0, 0.0)
     a.write(5, 2.5)
-    b = sv.Seqlock(buf, 0, "qd")  # another process's view of the same bytes
+    b = shm.Seqlock(buf, 0, "qd")  # another process's view of the same bytes
     assert b.read() == (5, 2.5)
-    sv._SEQ.pack_into(buf, 0, sv._SEQ.unpack_from(buf, 0)[0] + 1)  # odd: mid-write
+    shm._SEQ.pack_into(buf, 0, shm._SEQ.unpack_from(buf, 0)[0] + 1)  # odd: mid-write
     assert b.read() is None
 
 
 def test_ring_keeps_order_across_the_wrap_and_drops_when_full():
     cap = 8
-    ring = sv.RowRing(memoryview(bytearray(sv.RowRing.HEADER + cap * 64)), 0, "qd", cap, 16)
+    ring = shm.RowRing(memoryview(bytearray(shm.RowRing.HEADER + cap * 64)), 0, "qd", cap, 16)
     got: list = []
     for i in range(20):
         assert ring.push((i, i * 0.5), bytes([i]) * (i % 3))
@@ -65,7 +68,7 @@ def test_ring_keeps_order_across_the_wrap_and_drops_when_full():
 
 
 def test_message_slot_round_trip():
-    slot = sv.MessageSlot(SlaveToMaster)
+    slot = shm.MessageSlot(SlaveToMaster)
     m = SlaveToMaster(3, 123, 800.0, 2, 1, True, -0.001, 2.5, (0.1, 0.2, -0.3), 2, 9, 8, 7)
     import struct
 
@@ -172,11 +175,12 @@ def make_pressing(record: str, fail_open: bool = False, fail_zero: bool = False)
     return PressingDevice(record, fail_open, fail_zero)
 
 
-def config() -> MasterServiceConfig:
+def config(stall_limit_s: float = 60.0) -> MasterServiceConfig:
     cfg = MasterServiceConfig()
     # no SCHED_FIFO, no pinning: the test machine is shared
     cfg.master.servo_rt_priority = 0
     cfg.master.servo_cpu = -2
+    cfg.watchdog.stall_limit_s = stall_limit_s
     return cfg
 
 
@@ -184,14 +188,20 @@ class Network:
     """The network side of a servo without Zenoh: starts it, then offers a pressing slave's
     messages every millisecond (a contact with a stiffness estimate)."""
 
-    def __init__(self, record: str, fail_open: bool = False, fail_zero: bool = False) -> None:
+    def __init__(
+        self,
+        record: str,
+        fail_open: bool = False,
+        fail_zero: bool = False,
+        stall_limit_s: float = 60.0,
+    ) -> None:
         import functools
 
         self.rows: list = []
         self.servo = sv.Servo(
             "master",
-            sv.master_layout(),
-            config(),
+            master_layout(),
+            config(stall_limit_s),
             1234,
             functools.partial(make_pressing, record, fail_open, fail_zero),
             self.rows.extend,
@@ -216,7 +226,7 @@ class Network:
 
     def f_m(self) -> float:
         v = self.servo.status()
-        return 0.0 if v is None else v[1]
+        return 0.0 if v is None else v.f_m
 
     def start_pressing(self, f_min: float = 1.0, timeout_s: float = 30.0) -> None:
         """`start`, then wait until the servo renders more than `f_min` (at most
@@ -227,10 +237,10 @@ class Network:
             time.sleep(0.01)
 
 
-def run_network(record: str) -> None:
+def run_network(record: str, stall_limit_s: float = 60.0) -> None:
     """A network process for the kill and stall tests (run as a subprocess): prints the
     servo's pid once it renders more than 1 N, then feeds until killed."""
-    net = Network(record)
+    net = Network(record, stall_limit_s=stall_limit_s)
     net.start_pressing()
     print(f"pressing {net.servo.pid} {net.f_m():.3f}", flush=True)
     while True:
@@ -255,10 +265,10 @@ def gone(pid: int) -> bool:
 def network_proc(tmp_path):
     procs: list[subprocess.Popen] = []
 
-    def start(record: Path) -> tuple[subprocess.Popen, int]:
+    def start(record: Path, stall_limit_s: float = 60.0) -> tuple[subprocess.Popen, int]:
         code = (
             f"import sys; sys.path.insert(0, {str(HERE)!r}); "
-            f"from test_servo import run_network; run_network({str(record)!r})"
+            f"from test_servo import run_network; run_network({str(record)!r}, {stall_limit_s})"
         )
         p = subprocess.Popen(
             [sys.executable, "-c", code],
@@ -322,20 +332,61 @@ def test_network_killed_the_servo_ramps_to_zero_and_exits(tmp_path, network_proc
     assert "servo stopped: the network process is gone; forces off" in log
 
 
+def _count_lines(record: Path) -> int:
+    return len(record.read_text().splitlines())
+
+
 @pytest.mark.slow
-def test_network_stalled_the_servo_ramps_to_zero_and_exits(tmp_path, network_proc):
+def test_network_stalled_the_servo_ramps_to_zero_holds_and_resumes(tmp_path, network_proc):
+    """A stalled network process (SIGSTOP) is silence: the force ramps to zero as for a
+    silent slave, the servo keeps running (forces on, rendering zero) for the whole stall,
+    and presses again once the network is back (SIGCONT), without a restart."""
     record = tmp_path / "device.txt"
     proc, servo_pid = network_proc(record)
     n_before = len(forces(record)[0])
     os.kill(proc.pid, signal.SIGSTOP)
     try:
-        # a stale heartbeat: silence after 50 ms, zero after 100 ms, the end after 0.6 s
-        assert _wait_gone(servo_pid, 10.0)
+        time.sleep(1.5)  # the watchdog's 50 ms, the ramp's 50 ms, then zero for > 1 s
+        f_stalled, lines = forces(record)
+        assert not gone(servo_pid) and "close" not in lines
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+    during = np.array(f_stalled[n_before:])
+    assert len(during) > 100 and during[-1] == 0.0  # still ticking, rendering zero
+    peak = int(np.argmax(during))
+    first_zero = peak + int(np.flatnonzero(during[peak:] == 0.0)[0])
+    assert first_zero - peak >= 30  # a ramp over 50 ticks, not a step
+    assert np.all(during[first_zero:] == 0.0)  # no force while the stall lasts
+    # back: the feeder offers messages again and the force comes back (ramped up)
+    t_end = time.monotonic() + 20
+    while time.monotonic() < t_end and max(forces(record)[0][len(f_stalled) :] or [0]) < 1.0:
+        time.sleep(0.05)
+    after = np.array(forces(record)[0][len(f_stalled) :])
+    assert after.max() > 1.0 and not gone(servo_pid)
+    # up over the resume ramp (the handle kept pressing during the stall, so the model's
+    # force is far above 1 N by now: 1 N is reached within the ramp, but not in one step)
+    rise = after[: int(np.argmax(after > 1.0)) + 1]
+    assert len(rise[rise > 0]) >= 5
+    log = (tmp_path / "network.log").read_text()
+    assert "the network process is stalled" in log
+    assert "the network process is back after a" in log
+    assert "servo stopped" not in log
+
+
+@pytest.mark.slow
+def test_a_network_stall_past_the_bound_ends_the_servo_naming_it(tmp_path, network_proc):
+    record = tmp_path / "device.txt"
+    proc, servo_pid = network_proc(record, stall_limit_s=1.0)
+    n_before = len(forces(record)[0])
+    os.kill(proc.pid, signal.SIGSTOP)
+    try:
+        assert _wait_gone(servo_pid, 20.0)
     finally:
         os.kill(proc.pid, signal.SIGCONT)
     _assert_ramped_to_zero(record, n_before)
     log = (tmp_path / "network.log").read_text()
-    assert "servo stopped: the network process was silent for" in log
+    assert "servo stopped: the network process was stalled for" in log
+    assert "longer than [watchdog] stall_limit_s = 1" in log
 
 
 @pytest.mark.slow
@@ -374,9 +425,10 @@ def test_stop_turns_the_forces_off_and_reports_finished(tmp_path):
         assert extras["end"] == "stopped by the network process"
         assert "sched" in extras and "affinity" in extras
         # every row the servo pushed was drained: ticks are contiguous in time
-        t = np.array([v[0] for v, _ in net.rows])
+        built = [(net.servo.ch.row.build(v), p) for v, p in net.rows]
+        t = np.array([tk.t_ns for (tk, _), _ in built])
         assert len(t) > 10 and np.all(np.diff(t) > 0)
-        sent = [v[27] for v, p in net.rows if p]
+        sent = [ex.sent_seq for (_, ex), p in built if p]
         assert sent == list(range(1, len(sent) + 1))  # every message, in order
     finally:
         net.stop.set()
@@ -410,10 +462,10 @@ def test_a_device_that_fails_to_open_is_reported(tmp_path):
         net.servo.close()
 
 
-def test_a_factory_that_cannot_be_pickled_names_the_thread_isolation(tmp_path):
+def test_a_factory_that_cannot_be_pickled_says_what_can(tmp_path):
     dev = PressingDevice(str(tmp_path / "d.txt"))
-    with pytest.raises(sv.ServoError, match='isolation = "thread"'):
-        sv.Servo("master", sv.master_layout(), config(), 1, lambda: dev, list)
+    with pytest.raises(sv.ServoError, match="functools.partial"):
+        sv.Servo("master", master_layout(), config(), 1, lambda: dev, list)
 
 
 # ---------------------------------------------------------------- the slave's servo
@@ -482,8 +534,9 @@ def make_half_rate_devices(record: str) -> tuple[RecordingRobot, HalfRateForce]:
 
 
 def test_the_slave_ring_row_is_a_slave_tick_then_the_loop_s_figures():
-    """The servo's ring row format is written by hand: it must hold the /slave/tick
-    record's values in their order and types, then lateness, overruns and the sent seq."""
+    """The servo's ring row is generated from the SlaveTick and SlaveRowExtras dataclasses:
+    the /slave/tick record's values in their order and types (as the log packs them), then
+    the extras, and read back by name."""
     import struct
 
     from bridge.control.station import SlaveTick
@@ -493,10 +546,16 @@ def test_the_slave_ring_row_is_a_slave_tick_then_the_loop_s_figures():
     tk = SlaveTick(1, (2.0, 3.0, 4.0), 5.0, 6, 7, True, (8.0, 9.0, 10.0), 11, 12.0, 13, 14.0, False)
     flat = (tk.t_ns, *tk.p_s, tk.f_e, tk.taken_seq, tk.taken_boot, tk.holding, *tk.x_sd,
             tk.mode, tk.k, tk.segment, tk.f_e_true, tk.fresh)  # fmt: skip
-    fmt = sv.slave_layout().row_fmt
-    assert fmt.endswith("qqq")
-    got = struct.Struct("<" + fmt[:-3]).unpack(row_struct(TICKS["/slave/tick"]).pack(*flat))
+    from bridge.services.shm import Record
+
+    row = Record(*slave_layout().row_classes)
+    ex = SlaveRowExtras(15, 16, 17, True)
+    assert row.values(tk, ex) == (*flat, 15, 16, 17, True)
+    tick_fmt = row.fmt[: -len(Record(SlaveRowExtras).fmt)]
+    got = struct.Struct("<" + tick_fmt).unpack(row_struct(TICKS["/slave/tick"]).pack(*flat))
     assert got == flat and [type(v) for v in got] == [type(v) for v in flat]
+    packed = struct.pack("<" + row.fmt, *row.values(tk, ex))
+    assert row.build(struct.unpack("<" + row.fmt, packed)) == (tk, ex)
 
 
 def test_the_slave_servo_tells_the_station_which_force_readings_are_repeats(tmp_path):
@@ -505,14 +564,12 @@ def test_the_slave_servo_tells_the_station_which_force_readings_are_repeats(tmp_
     repeat, in its rows (the log's /slave/tick) as the station took them."""
     import functools
 
-    from bridge.control.station import SlaveTick
-
     cfg = SlaveServiceConfig()
     cfg.slave.servo_rt_priority, cfg.slave.servo_cpu = 0, -2
     rows: list = []
     servo = sv.Servo(
         "slave",
-        sv.slave_layout(),
+        slave_layout(),
         cfg,
         4321,
         functools.partial(make_half_rate_devices, str(tmp_path / "robot.txt")),
@@ -531,8 +588,7 @@ def test_the_slave_servo_tells_the_station_which_force_readings_are_repeats(tmp_
         servo.stop()
     finally:
         servo.close()
-    i_fresh = len(SlaveTick.__dataclass_fields__) + 4 - 1  # p_s and x_sd are 3 values each
-    fresh = [v[i_fresh] for v, _ in rows]
+    fresh = [servo.ch.row.build(v)[0].fresh for v, _ in rows]
     assert len(fresh) >= 50 and all(type(f) is bool for f in fresh)
     # read 1 is sample 0, read 2 sample 1, read 3 sample 1 again, ...
     assert fresh == [True] + [i % 2 == 1 for i in range(1, len(fresh))]
@@ -547,7 +603,7 @@ def run_slave_network(record: str) -> None:
     cfg.slave.servo_rt_priority, cfg.slave.servo_cpu = 0, -2
     servo = sv.Servo(
         "slave",
-        sv.slave_layout(),
+        slave_layout(),
         cfg,
         4321,
         functools.partial(make_slave_devices, record),
@@ -604,7 +660,7 @@ def test_a_servo_leaves_sched_fifo_when_its_loop_is_over():
     its CPU. In a child process: this one's scheduling stays as it is."""
     code = (
         "import os\n"
-        "from bridge.services.servo import leave_realtime\n"
+        "from bridge.services.realtime import leave_realtime\n"
         "try:\n"
         "    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\n"
         "except OSError:\n"
@@ -648,10 +704,10 @@ def test_a_servo_raises_its_drivers_io_threads_below_itself():
     left as it is (`realtime` sets it), also when it is among them; `leave_realtime` puts
     them back once the loop is over. In a child process."""
     out = _in_child(
-        _IO_THREAD + "from bridge.services.servo import raise_io_threads\n"
+        _IO_THREAD + "from bridge.services.realtime import raise_io_threads\n"
         "t = threading.Thread(target=io, name='fri-30200'); t.start()\n"
         "other = threading.Thread(target=io, name='worker'); other.start()\n"
-        "from bridge.services.servo import leave_realtime\n"
+        "from bridge.services.realtime import leave_realtime\n"
         "said, ids = raise_io_threads(69, [t, threading.current_thread(), t])\n"
         "raised = policy(t) == (os.SCHED_FIFO, 69) and ids == [t]\n"
         "rest = policy(other)[0] == os.SCHED_OTHER\n"
@@ -693,9 +749,9 @@ def test_the_servo_raises_the_threads_its_devices_declare(monkeypatch):
         calls.append(("io", prio, list(threads)))
         return "raised", list(threads)
 
-    monkeypatch.setattr(sv, "realtime", realtime)
-    monkeypatch.setattr(sv, "raise_io_threads", raise_io)
-    role = object.__new__(sv._ServoRole)
+    monkeypatch.setattr(servo_proc, "realtime", realtime)
+    monkeypatch.setattr(servo_proc, "raise_io_threads", raise_io)
+    role = object.__new__(servo_proc.ServoRole)
     role.extras, role.io_threads = {}, []
     cfg = SimpleNamespace(servo_rt_priority=70, servo_cpu=-1, fifo_spin_us=50.0)
     fri, netft = threading.Thread(name="fri-1"), threading.Thread(name="netft-1")
@@ -723,7 +779,7 @@ def test_threads_started_at_sched_fifo_keep_it_and_the_caller_returns():
     (they inherit it) and its main thread goes back to SCHED_OTHER; rt_priority 0 asks
     for nothing."""
     out = _in_child(
-        _IO_THREAD + "from bridge.services.servo import start_realtime_threads\n"
+        _IO_THREAD + "from bridge.services.realtime import start_realtime_threads\n"
         "ts = []\n"
         "def start():\n"
         "    ts.append(threading.Thread(target=io)); ts[-1].start()\n"

@@ -122,7 +122,7 @@ def cmd_service(args: argparse.Namespace) -> int:
     """ammt master / ammt slave."""
     from bridge.app import registry
     from bridge.net.transport import TransportError
-    from bridge.services.common import setup_logging, stop_on_signals, write_json
+    from bridge.services.common import final_line, setup_logging, stop_on_signals, write_json
     from devices.interfaces import DeviceError
 
     role = args.command
@@ -165,8 +165,16 @@ def cmd_service(args: argparse.Namespace) -> int:
             except OSError:
                 pass  # the output folder itself is what failed
         return 1
-    log.info("stopped cleanly: %s", json.dumps(summary.get("metrics", {})) or "")
-    return 0
+    end = service.end
+    line = final_line(summary, end)
+    if end is not None and end.clean:
+        log.info("%s; metrics %s", line, json.dumps(summary.get("metrics", {})))
+        return 0
+    print(f"ammt {role}: {line}", file=sys.stderr)
+    if out is not None:
+        with contextlib.suppress(OSError):
+            write_json(out / "error.json", {"error": line})
+    return 1
 
 
 def _drop_empty_log(service: Any, log_path: Path | None, default_log: bool) -> None:
@@ -466,7 +474,7 @@ def cmd_standins(args: argparse.Namespace) -> int:
     from bridge.app.registry import load_config
     from bridge.services.common import setup_logging, stop_on_signals
     from bridge.services.config import STANDIN_RT_PRIORITY, SlaveServiceConfig
-    from bridge.services.servo import start_realtime_threads
+    from bridge.services.realtime import start_realtime_threads
     from devices.fri.driver import DEFAULT_PORT as FRI_PORT
     from devices.fri.driver import FRIRobot
     from devices.netft import RDT_PORT, NetFTSensor
