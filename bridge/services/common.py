@@ -17,6 +17,7 @@ from typing import Any
 
 from bridge.net.endpoint import Endpoint
 from bridge.net.pairing import MESSAGE_RATE_CAP_HZ, PeerFilter, new_boot_id
+from bridge.services.lograte import limit_repeats
 from bridge.wire.auth import Authenticator, PairKeyError, load_key
 from bridge.wire.config import ConfigError
 from bridge.wire.timesync import ClockSync
@@ -28,12 +29,19 @@ CLOCK_LOG_NS = 500_000_000
 
 
 def setup_logging(role: str, verbose: bool = False) -> logging.Logger:
+    """Log lines to stderr, repeating warnings rate-limited (`lograte`). A process whose
+    root logger has handlers already keeps them as they are (`basicConfig`)."""
+    root = logging.getLogger()
+    before = list(root.handlers)
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         stream=sys.stderr,
         format=f"ammt-{role} %(asctime)s %(levelname)s %(message)s",
         datefmt="%H:%M:%S",
     )
+    for h in root.handlers:
+        if h not in before:
+            limit_repeats(h)
     return logging.getLogger(f"ammt.{role}")
 
 

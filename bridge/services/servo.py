@@ -764,6 +764,8 @@ def servo_main(spec: ServoSpec) -> None:
     if spec.log_fd is not None:
         fd = spec.log_fd.fileno()
         os.set_blocking(fd, False)
+        from bridge.services.lograte import limit_repeats
+
         h = PipeLogHandler(fd)
         h.setFormatter(
             logging.Formatter(
@@ -771,7 +773,7 @@ def servo_main(spec: ServoSpec) -> None:
             )
         )
         root = logging.getLogger()
-        root.handlers[:] = [h]
+        root.handlers[:] = [limit_repeats(h)]
         root.setLevel(logging.DEBUG if spec.verbose else logging.INFO)
     else:
         from bridge.services.common import setup_logging
