@@ -67,6 +67,7 @@ BASE = {
     "standins": ["-c", str(REPO / "configs" / "slave-sim-fri.toml")],
     "demo": [],
     "certs init": ["--out", "certs"],
+    "load": ["--busy", "1"],
 }
 """Each command's required arguments (enough for argparse)."""
 
@@ -97,6 +98,9 @@ def tmp(tmp_path, monkeypatch):
     from sim_backends.standins import runner
 
     monkeypatch.setattr(runner, "SlaveStandins", _started)
+    from bridge.app import load
+
+    monkeypatch.setattr(load, "start_load", _started)
     return tmp_path
 
 

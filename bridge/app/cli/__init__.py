@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     from bridge.app.cli import certs
 
     certs.add_parsers(sub)
+    from bridge.app.cli import load  # ammt load
+
+    load.add_parsers(sub)
     return p
 
 
