@@ -712,6 +712,8 @@ def merge_summaries(
     """The demo's summary from the master's and the slave's: the run's identity (scheme,
     task, env, seed, delay, output directory), the metrics, the link and the loops, rounded
     (`round_floats`), and the timing verdict (`timing_verdict`)."""
+    from bridge.services.rtpath import brief as rtpath_brief
+
     m = ms.get("metrics", {})
     loop = ms.get("loop", {})
     out = {
@@ -756,6 +758,9 @@ def merge_summaries(
             if k in ("sched", "affinity", "mlockall", "spin_us", "gc")
         }
         or None,
+        # the network processes' message-path threads (`bridge.services.rtpath`)
+        "master_net_rt": rtpath_brief(ms.get("net_rt")),
+        "slave_net_rt": rtpath_brief(ss.get("net_rt")),
         "slave_rate_hz": ss.get("loop", {}).get("rate_hz"),
         "slave_lateness_us_p99": ss.get("loop", {}).get("lateness_us_p99"),
         "slave_worst_second": _worst(ss.get("loop", {})),

@@ -162,6 +162,8 @@ class ServiceBase:
         """The egress shim of the last endpoint: its counters go into the summary."""
         self.rate_hz = rate_hz
         self.rec = self.slog = None
+        self.rtpath: Any = None
+        """The message path's real-time setup (`bridge.services.rtpath`), once running."""
 
     def run(self, stop) -> dict:
         """Open the log, run the service, close the log whatever happens (a device or
@@ -273,6 +275,8 @@ class ServiceBase:
                 "scale": self.wd.scale,
             },
         }
+        if self.rtpath is not None:
+            out["net_rt"] = self.rtpath.report()
         pump = self.endpoint.pump if self.endpoint is not None else self.last_pump
         if pump is not None:
             out["link"] = pump.settings.as_dict()

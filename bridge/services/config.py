@@ -56,6 +56,15 @@ def _check_servo(isolation: str, rt_priority: int, cpu: int) -> None:
     check_number("servo_cpu", cpu, -2, 4095, integer=True, unit="(-1: the last CPU, -2: none)")
 
 
+def _check_net_rt(net_rt_priority: int, servo_rt_priority: int) -> None:
+    check_number("net_rt_priority", net_rt_priority, 0, 99, integer=True)
+    if net_rt_priority > 0 and servo_rt_priority > 0 and net_rt_priority >= servo_rt_priority:
+        raise ValueError(
+            f"net_rt_priority = {net_rt_priority}: must be below servo_rt_priority "
+            f"({servo_rt_priority}), or 0"
+        )
+
+
 def _check_loop(rate_hz: float, duration_s: float, spin_us: float) -> None:
     _check_rate("rate_hz", rate_hz)
     check_number("duration_s", duration_s, 0.0, MAX_DURATION_S, unit="s (0: until stopped)")
@@ -115,10 +124,18 @@ class MasterLoopConfig:
     spin_us). A SCHED_FIFO task wakes within microseconds of its sleep's end, so a long
     spin only burns the CPU the network process needs (4 kHz, measured here: p99 lateness
     3-10 us with 20-400 us of spin, 63 % of a core at 400 us, 33 % at 50 us)."""
+    net_rt_priority: int = 60
+    """isolation = "process": the network process's message-path threads (Zenoh's rx, tx,
+    acc and net threads, the subscriber's callback, the servo's drain, the link shim) ask
+    for SCHED_FIFO at this priority (1-99, below servo_rt_priority; 0: not asked), the
+    rest of it (recorder, status, logging) stays at normal priority
+    (`bridge.services.rtpath`). 60: below both servos (80, 70) and the slave's driver
+    threads (69), so a pair on one machine never has a network thread above a servo."""
 
     def __post_init__(self) -> None:
         _check_loop(self.rate_hz, self.duration_s, self.spin_us)
         _check_servo(self.isolation, self.servo_rt_priority, self.servo_cpu)
+        _check_net_rt(self.net_rt_priority, self.servo_rt_priority)
         check_number("fifo_spin_us", self.fifo_spin_us, 0.0, MAX_SPIN_US, unit="us")
         # the master sends at most once per tick: a faster m2s rate is a config mistake
         _check_rate("m2s_rate_hz", self.m2s_rate_hz, self.rate_hz, hi_name="rate_hz")
@@ -146,10 +163,13 @@ class SlaveLoopConfig:
     """As the master's."""
     fifo_spin_us: float = 50.0
     """As the master's."""
+    net_rt_priority: int = 50
+    """As the master's; below the master's network (60), as the servos are ordered."""
 
     def __post_init__(self) -> None:
         _check_loop(self.rate_hz, self.duration_s, self.spin_us)
         _check_servo(self.isolation, self.servo_rt_priority, self.servo_cpu)
+        _check_net_rt(self.net_rt_priority, self.servo_rt_priority)
         check_number("fifo_spin_us", self.fifo_spin_us, 0.0, MAX_SPIN_US, unit="us")
         # telemetry above the loop rate is sent every tick
         _check_rate("telemetry_hz", self.telemetry_hz)

@@ -31,6 +31,7 @@ from bridge.net.transport import TransportError
 from bridge.services.common import ServiceBase
 from bridge.services.config import MasterServiceConfig
 from bridge.services.loop import MasterForceGate
+from bridge.services.rtpath import start_message_path
 from bridge.services.servo import FINISHED, STATE_NAMES, LoopView, Servo, ServoError
 from bridge.services.spool import RowSpool
 from bridge.wire.messages import SlaveToMaster
@@ -274,10 +275,16 @@ class MasterService(ServiceBase):
                         servo.pid,
                         ep.pump.settings.as_dict(),
                     )
+                    # memory locked before the loop runs: mlockall stalls this process ~0.2 s
+                    self.rtpath = start_message_path(
+                        cfg.master.net_rt_priority, self.inbox.listeners
+                    )
                     servo.go()
+                    self.rtpath.apply()  # and the drain thread go() started
                     try:
                         servo.wait(stop, idle=view.sample_steal)
                     finally:
+                        self.rtpath.close()
                         self._done.set()
                         pairer.join(timeout=2.0)
                 finally:

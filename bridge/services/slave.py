@@ -25,6 +25,7 @@ from bridge.net.pairing import PairingServer
 from bridge.net.transport import control_publisher
 from bridge.services.common import ServiceBase
 from bridge.services.config import SlaveServiceConfig
+from bridge.services.rtpath import start_message_path
 from bridge.services.servo import STATE_NAMES, LoopView, Servo, ServoError, slave_layout
 from bridge.services.spool import RowSpool
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
@@ -242,7 +243,12 @@ class SlaveService(ServiceBase):
                     if self.slog is not None:
                         self.slog.rec.metadata("link", ep.pump.settings.as_dict())
                     self.state = "running"
+                    # memory locked before the loop runs: mlockall stalls this process ~0.2 s
+                    self.rtpath = start_message_path(
+                        cfg.slave.net_rt_priority, self.inbox.listeners
+                    )
                     servo.go()
+                    self.rtpath.apply()  # and the drain thread go() started
                     log.info(
                         "ready on ammt/%s (%s, %g Hz in servo process %d, link %s)",
                         cfg.transport.pair,
@@ -256,6 +262,8 @@ class SlaveService(ServiceBase):
                         self._log_silent(cfg.watchdog.timeout_ms)
                         self._silent_since = None
                 finally:
+                    if self.rtpath is not None:
+                        self.rtpath.close()
                     self.pairing.undeclare()
                     self._tele.undeclare()
                     sub = getattr(self, "_master_token_sub", None)

@@ -64,6 +64,7 @@ LEGIT: set[tuple[str, str, str]] = {
         for t in ("master", "slave")
         for k, v in (
             ("servo_rt_priority", "0"),
+            ("net_rt_priority", "0"),  # the network's message path: not asked (issue 24)
             ("servo_cpu", "-1"),
             ("servo_cpu", "0"),
             ("fifo_spin_us", "0"),
