@@ -90,7 +90,7 @@ class MessagePath:
         self._last_callback = 0
         self._raised: dict[int, str] = {}
         self._normal: dict[int, str] = {}
-        self._lowered: list[str] = []
+        self._lowered: set[str] = set()
         self.refused: str | None = None
         self.mlockall = "not asked"
         self._lock = threading.Lock()
@@ -161,7 +161,7 @@ class MessagePath:
                 if _policy(tid) in (os.SCHED_FIFO, os.SCHED_RR):
                     try:
                         os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-                        self._lowered.append(name)
+                        self._lowered.add(name)
                     except (OSError, AttributeError):
                         pass
             self._normal = rest
@@ -222,7 +222,7 @@ class MessagePath:
                 "normal": {n: t for t, n in sorted(self._normal.items())},
             }
             if self._lowered:
-                out["put_back"] = sorted(set(self._lowered))
+                out["put_back"] = sorted(self._lowered)
         return out
 
 
