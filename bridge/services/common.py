@@ -190,6 +190,8 @@ class ServiceBase:
         """Messages not sent because they were older than `[pairing] max_age_ms` by the time
         this process could send them (it was stalled): the peer would take them as
         silence."""
+        self.rtpath: Any = None
+        """The message path's real-time setup (`bridge.services.rtpath`), once running."""
 
     def run(self, stop) -> dict:
         """Open the log, run the service, close the log whatever happens (a device or
@@ -319,6 +321,8 @@ class ServiceBase:
                 "scale": self.wd.scale,
             },
         }
+        if self.rtpath is not None:
+            out["net_rt"] = self.rtpath.report()
         pump = self.endpoint.pump if self.endpoint is not None else self.last_pump
         if pump is not None:
             out["link"] = pump.settings.as_dict()
