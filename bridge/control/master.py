@@ -86,6 +86,15 @@ class MasterController:
     def mode(self) -> MasterMode:
         return _MODE_OF_ACTIVE[self.model.active]
 
+    @property
+    def local_model(self) -> bool:
+        """Whether this scheme's model can be rendered without the slave's messages: a
+        spring of the handle's position (adaptive eq. (6)-(9), the previous MMT's), which
+        the master renders through a silence of the slave (`bridge.control.watchdog`).
+        Direct reflection has none: it renders the last f_e the slave sent, a force that
+        does not depend on where the handle is."""
+        return not self.model.per_message
+
     def _render(self, f_model: float) -> float:
         # a contact only pushes; safety cap
         f = 0.0 if f_model < 0.0 else self.f_max if f_model > self.f_max else f_model

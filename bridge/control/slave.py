@@ -10,9 +10,15 @@ Adaptive scheme (Sec. III, Fig. 4 and 5):
   HOLD_RELEASE  entered when f_e <= f_sn: hold until the master's position command has come
                 back to the slave (x_sd >= x_s - reach_tol), then FREE.
   Four additions the paper does not cover:
-  - While the master's watchdog scales its force (m2s `scale` < 1: the slave fell silent to
-    it, and the force command ramps to zero and back), a falling f_e is not a release, and
-    for `REGAIN_NS` after the scale is back at 1 only a command below f_sn releases.
+  - While the master's watchdog scales its force (m2s `scale` < 1: the slave was silent to
+    it for longer than the master renders its model through, and the force command ramps
+    to zero and back; or the device's forces are off), the slave in FORCE holds its
+    position: it neither follows the falling command off the object (measured before:
+    33 mm back, then a 7 N push and a 25 mm fall of the hand when the slave was heard
+    again) nor presses towards a force the handle no longer renders; its force stays what
+    it was. When the scale is back at 1, force control resumes from the measured force,
+    rate-limited. A low f_e is not a release while the scale is below 1, and for
+    `REGAIN_NS` after it is back at 1 only a command below f_sn releases.
   - In HOLD_RELEASE, a master that goes on deeper by `REPRESS_M` than at the release is
     pressing on: FREE, and the contact is found again.
     Without these two, one stall of either side, or a light first touch, released the
@@ -164,6 +170,9 @@ class SlaveController:
         self._resume = False
         self.regain_until_ns = -1
         """Until then a low f_e in FORCE releases only with a low command (`REGAIN_NS`)."""
+        self.scaled_hold: Vec3 | None = None
+        """In FORCE while the master's scale is below 1: the position held (where the robot
+        was when the scale fell below 1); None otherwise."""
         self.seq = 0
         self.rejected_stale = 0
 
@@ -233,6 +242,7 @@ class SlaveController:
         master = self.master
         if self._resume:
             self._resume = False
+            self.scaled_hold = None  # a hold that goes on starts again from here
             if self.mode is _FORCE and master is not None:
                 self._start_force(x_s, f_e, master.f_md)
         if master is None:  # nothing commanded yet: stay where we are
@@ -294,8 +304,19 @@ class SlaveController:
         if self.mode is _FORCE:
             self._segment_step(x_s, f_e)
             if master.scale < 1.0:
+                # the master ramps its force for a silent slave (or its device's forces are
+                # off): hold where the robot is, neither retracting off the object (the
+                # fall on resume) nor pressing on towards a force the handle no longer
+                # renders (`scaled_hold`)
                 self.regain_until_ns = t_ns + REGAIN_NS
-            elif f_e <= p.f_sn and (t_ns >= self.regain_until_ns or master.f_md <= p.f_sn):
+                if self.scaled_hold is None:
+                    self.scaled_hold = p_s
+                return self.scaled_hold
+            if self.scaled_hold is not None:
+                # the scale is back at 1: force control resumes from the measured state
+                self.scaled_hold = None
+                self._start_force(x_s, f_e, master.f_md)
+            if f_e <= p.f_sn and (t_ns >= self.regain_until_ns or master.f_md <= p.f_sn):
                 self._leave_contact(_HOLD_RELEASE)
                 self.x_hold = p_s
                 self.x_sd_release = x_sd
@@ -334,6 +355,7 @@ class SlaveController:
         self.armed = False
         self.f_rest = math.inf
         self.regain_until_ns = -1  # a ramp of this contact says nothing about the next
+        self.scaled_hold = None
 
     def _track(self, t_ns: int, x_s: float, f_e: float, master: MasterToSlave) -> Vec3:
         p = self.p

@@ -363,44 +363,65 @@ def first(rows: list[Row], pred: Callable[[Row], bool], start: int = 0) -> int:
 # the master's watchdog scaled its force towards zero, the slave's force control followed
 # the command down, f_e fell below f_sn and the slave took it for a release. The master then
 # dropped its model with the operator still pressing, the slave held, and the operator fell
-# through to -190 mm with nothing rendered.
+# through to -190 mm with nothing rendered. Then (issue 24): the slave no longer released,
+# but it still followed the falling command off the object (33 mm measured in the services)
+# and pushed back in when the scale came back: the handle pushed 7 N, the hand fell 25 mm.
+# Now the slave holds where it is while the scale is below 1.
+@pytest.mark.parametrize("guarded", [False, True])
 @pytest.mark.parametrize("silent_s", [1.0, 2.0])
-def test_adaptive_watchdog_ramp_is_not_a_release(silent_s):
+def test_adaptive_watchdog_ramp_holds_the_contact(silent_s, guarded):
     p = ControlParams()
     path = press_and_hold(4.0)
     i_silent = len(path) - int(3.0 / DT)
     scales = watchdog_scales(len(path), i_silent, silent_s)
-    rows, master, slave = run(p, path, lag_s=0.03, scale_at=scales.__getitem__)
+    limits = SafetyLimits.from_task(4.0, centre=(0.0, 0.0, 0.0)) if guarded else None
+    rows, master, slave = run(p, path, lag_s=0.03, scale_at=scales.__getitem__, limits=limits)
     i_off = first(rows, lambda r: r.m2s.scale < 1.0)
     i_on = first(rows, lambda r: r.m2s.scale == 1.0, i_off)
-    # the case: the command fell with the scale and the force with it, below f_sn
+    # the case: the command fell with the scale, below f_sn
     assert min(r.m2s.f_md for r in rows[i_off:i_on]) < p.f_sn
-    assert min(r.f_e for r in rows[i_off : i_on + 100]) <= p.f_sn
+    # the slave held: one position command, where the robot was when the scale fell, and
+    # the force stayed what it was (the robot lags its command: it was at rest, holding)
+    held = rows[i_off]
+    assert all(r.cmd == held.x_s for r in rows[i_off:i_on])
+    f0 = rows[i_off - 1].f_e
+    assert max(abs(r.f_e - f0) for r in rows[i_off:i_on]) < 0.01
     # and the contact held: no release, the model kept rendering, the force came back
     assert distinct(r.slave_mode for r in rows) == SLAVE_SEQUENCE[:3]
     i_render = first(rows, lambda r: r.master_mode is MasterMode.RENDERING)
     assert all(r.master_mode is MasterMode.RENDERING for r in rows[i_render:])
     assert all(r.s2m.contact for r in rows[first(rows, lambda r: r.s2m.contact) :])
-    i_regained = first(rows, lambda r: r.f_e > p.f_sn, i_on)
-    assert i_regained - i_on < REGAIN_NS // DT_NS
+    # without a step: force control restarts where the robot is, from the measured force
+    f = [r.f_e for r in rows]
+    after = max(abs(f[i + 1] - f[i]) for i in range(i_on - 1, len(f) - 1))
+    before = max(abs(f[i + 1] - f[i]) for i in range(i_off - 200, i_off - 1))
+    assert after <= before + 0.01
     assert rows[-1].f_e == pytest.approx(rows[-1].m2s.f_md, rel=0.05)
     assert slave.episode == 1
 
 
 def test_adaptive_release_during_the_watchdog_ramp_ends_the_contact_when_it_is_back():
-    """The operator lets go while the slave is silent to the master: the command is low with
-    the scale back at 1, which is a release (then FREE once the master is above)."""
+    """The operator lets go while the slave is silent to the master: the slave held during
+    the ramp (at the force it had, never more); with the scale back at 1 the command is
+    low, force control follows it down from the measured force, and the contact ends as
+    soon as f_e is below f_sn (not REGAIN_NS later: the command says the operator let
+    go); then FREE once the master is above."""
     p = ControlParams()
     path = press_and_hold(1.0)
     i_silent = len(path) - int(0.5 / DT)
-    path += [TOP] * int(1.0 / DT)
+    path += [TOP] * int(3.0 / DT)
     scales = watchdog_scales(len(path), i_silent, 1.0)
     rows, master, slave = run(p, path, lag_s=0.03, scale_at=scales.__getitem__)
     assert distinct(r.slave_mode for r in rows) == SLAVE_SEQUENCE
     i_off = first(rows, lambda r: r.m2s.scale < 1.0)
     i_on = first(rows, lambda r: r.m2s.scale == 1.0, i_off)
+    f0 = rows[i_off - 1].f_e
+    assert max(r.f_e for r in rows[i_off:i_on]) < f0 + 0.01  # held, never pressed harder
+    assert min(r.f_e for r in rows[i_off:i_on]) > f0 - 0.01  # nor retracted
     i_release = first(rows, lambda r: r.slave_mode is SlaveMode.HOLD_RELEASE)
-    assert i_release == i_on  # not REGAIN_NS later: the command says the operator let go
+    assert i_release > i_on
+    assert rows[i_release - 1].f_e > p.f_sn >= rows[i_release].f_e
+    assert all(r.m2s.f_md <= p.f_sn for r in rows[i_on:i_release])
     assert rows[-1].master_mode is MasterMode.IDLE
 
 
@@ -429,14 +450,18 @@ def test_adaptive_object_gone_after_the_watchdog_ramp_releases_after_regain(guar
     assert all(r.m2s.f_md > p.f_sn for r in rows[i_on:i_release])  # the operator presses
     # REGAIN_NS from the last period with the scale below 1
     assert i_release - (i_on - 1) == REGAIN_NS // DT_NS
+    # held while the scale was below 1 (the object went from under a robot holding still)
+    assert all(r.cmd == rows[i_off].x_s for r in rows[i_off:i_on])
     v_press = slave.fc.v_press
     travel = rows[i_gone].x_s - min(r.cmd for r in rows[i_gone:])
-    assert travel <= v_press * (i_release - i_gone) * DT + 1e-9
-    # then it goes no deeper: it holds where it is (guarded: the master at -10 mm is above
-    # the robot only unguarded, which then follows the master back up in FREE)
+    assert travel <= v_press * (i_release - i_on) * DT + 1e-9
+    # then it goes no deeper: it holds where it is, or, if it went below the master's
+    # position, follows the master back up in FREE
     deepest = rows[i_release - 1].cmd
     assert all(r.cmd >= deepest for r in rows[i_release:])
-    assert rows[-1].slave_mode is (SlaveMode.HOLD_RELEASE if guarded else SlaveMode.FREE)
+    r = rows[i_release]
+    below = r.m2s.x_m[2] >= r.x_s - p.reach_tol
+    assert rows[-1].slave_mode is (SlaveMode.FREE if below else SlaveMode.HOLD_RELEASE)
 
 
 # Regression (the demo with the FRI stand-ins, CI under load): a light first touch went to
