@@ -68,17 +68,39 @@ class WatchdogConfig:
     """The peer is silent when no message has arrived for this long. Messages arrive every
     1-2 ms; 50 ms rides out a Python process descheduled on a loaded machine."""
     ramp_ms: float = 50.0
-    """Master: the force ramps to zero over this long once the slave is silent."""
+    """Master: the force ramps to zero over this long once the slave is silent (and the
+    local model has been rendered through `render_ms`)."""
     resume_ms: float = 200.0
     """Master: the force ramps back up over this long when the slave returns."""
+    render_ms: float = 5000.0
+    """Master: while the slave is silent, the local model keeps rendering for this long
+    after `timeout_ms`, then the force ramps down (0: ramp at the timeout). Only the spring
+    models render through (adaptive, mmt, mmt-fmu); direct reflection ramps at the timeout.
+
+    Why 5 s. Rendering the model without the slave's messages is what model mediation is
+    for, and it keeps every safety rule: the model is a passive spring of the handle's
+    position (eq. (6)-(9); its energy eq. (30) stays bounded), capped at f_max and limited
+    in rate, and the slave, when it hears the master, is commanded the very force the
+    handle renders (never more). What the silence takes away is confirmation: new
+    stiffnesses, and news that the slave left the contact. So the bound is how long an
+    operator may feel a contact nobody confirms. A ramp-down while the operator presses is
+    a fall of the hand (measured before this: 25 mm after a 2 s s2m cut), so the bound
+    must cover the outages a lab sees in ordinary use: a 2 s one-way cut (issue 24's test)
+    and a 3 s stall of a network process (its SIGSTOP test), plus a loaded machine's late
+    arrivals (heartbeats 600 ms late were measured): 5 s. Past that the master ramps down;
+    a longer stall (the issue's 10 s one) is one the handle tells the operator about."""
 
     def __post_init__(self) -> None:
         for k in ("timeout_ms", "ramp_ms", "resume_ms"):
             check_number(k, getattr(self, k), MIN_WATCHDOG_MS, MAX_WATCHDOG_MS, unit="ms")
+        check_number("render_ms", self.render_ms, 0.0, MAX_WATCHDOG_MS, unit="ms (0: none)")
 
     def make(self) -> ArrivalWatchdog:
         return ArrivalWatchdog(
-            int(self.timeout_ms * 1e6), int(self.ramp_ms * 1e6), int(self.resume_ms * 1e6)
+            int(self.timeout_ms * 1e6),
+            int(self.ramp_ms * 1e6),
+            int(self.resume_ms * 1e6),
+            int(self.render_ms * 1e6),
         )
 
 

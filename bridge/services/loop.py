@@ -272,26 +272,41 @@ def exact_run(out: dict[str, Any], lat_us: npt.NDArray[np.float64], window: int 
 
 
 class MasterForceGate:
-    """The master's scale on its rendered force each period: the arrival watchdog's ramp
+    """The master's scale on its rendered force each period: the arrival watchdog's
     (`bridge.control.watchdog`), and zero while the device has its forces off (a force the
     operator no longer feels is never commanded at the slave either). Each change is logged
-    once. One implementation for the loop in the service's process and in the servo's."""
+    once. One implementation for the loop in the service's process and in the servo's.
 
-    def __init__(self, wd: Any, timeout_ms: float, ramp_ms: float, resume_ms: float, log: Any):
+    While the slave is silent the master renders its local model through for the
+    watchdog's `render_ns` (`[watchdog] render_ms`) before the ramp, when `local_model` is
+    True: the scheme's model is a spring of the handle's position (adaptive, mmt, mmt-fmu;
+    `MasterController.local_model`). False (direct reflection, or a caller that does not
+    say) ramps at the timeout."""
+
+    def __init__(
+        self,
+        wd: Any,
+        timeout_ms: float,
+        ramp_ms: float,
+        resume_ms: float,
+        log: Any,
+        local_model: bool = False,
+    ):
         self.wd = wd
         self.timeout_ms, self.ramp_ms, self.resume_ms = timeout_ms, ramp_ms, resume_ms
         self.log = log
+        self.local_model = local_model
         self.forces_off = False
 
     def scale(
         self, now: int, last_arrival_ns: int | None, forces_enabled: bool, quiet: bool = False
     ) -> float:
         """This period's scale. `last_arrival_ns`: the last accepted message's arrival (None:
-        none, or the network side is gone); `quiet`: the watchdog's change is not logged
-        (the caller has said why already)."""
+        none, or the network side is gone: no render-through); `quiet`: the watchdog's
+        change is not logged (the caller has said why already)."""
         wd = self.wd
-        was_tripped = wd.tripped
-        s = wd.step(now, last_arrival_ns)
+        was_tripped, was_through, was_scale = wd.tripped, wd.rendering_through, wd.scale
+        s = wd.step(now, last_arrival_ns, self.local_model)
         if not forces_enabled:
             if not self.forces_off:
                 self.forces_off = True
@@ -302,13 +317,23 @@ class MasterForceGate:
         elif self.forces_off:
             self.forces_off = False
             self.log.info("the device's forces are on again")
-        if wd.tripped != was_tripped and not quiet:
-            if wd.tripped:
+        if not quiet and (wd.tripped != was_tripped or wd.rendering_through != was_through):
+            if wd.tripped and wd.rendering_through and not was_tripped:
                 self.log.warning(
-                    "slave silent for %g ms: ramping the force to zero over %g ms",
+                    "slave silent for %g ms: rendering the local model for up to %g ms, "
+                    "then ramping the force to zero over %g ms",
                     self.timeout_ms,
+                    wd.render_ns / 1e6,
                     self.ramp_ms,
                 )
-            else:
+            elif wd.tripped and not wd.rendering_through:
+                self.log.warning(
+                    "slave silent for %g ms: ramping the force to zero over %g ms",
+                    self.timeout_ms + (wd.render_ns / 1e6 if was_through else 0.0),
+                    self.ramp_ms,
+                )
+            elif not wd.tripped and was_through and was_scale == 1.0:
+                self.log.info("slave is back: the local model was rendered throughout")
+            elif not wd.tripped:
                 self.log.info("slave is back: ramping the force up over %g ms", self.resume_ms)
         return float(s)

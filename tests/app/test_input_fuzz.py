@@ -57,6 +57,7 @@ LEGIT: set[tuple[str, str, str]] = {
     # the contact normal's first component (the others 0, 1): still a direction
     *(("control", "normal", v) for v in ("-1", "0", "1e300")),
     ("sim", "delay_ms", "0"),  # ammt sim: no delay
+    ("watchdog", "render_ms", "0"),  # the master ramps at the timeout (issue 24)
     # the servo process (issue 14): priority 0 is "no SCHED_FIFO", CPU -1 the last one,
     # CPU 0 the first, no spin under SCHED_FIFO
     *(
