@@ -406,7 +406,12 @@ class MasterService(ServiceBase):
         i = 0
         t_done = None
         gate = MasterForceGate(
-            wd, cfg.watchdog.timeout_ms, cfg.watchdog.ramp_ms, cfg.watchdog.resume_ms, log
+            wd,
+            cfg.watchdog.timeout_ms,
+            cfg.watchdog.ramp_ms,
+            cfg.watchdog.resume_ms,
+            log,
+            local_model=ctrl.local_model,
         )
         self.log_limits(self.limits, None)
         self.state = "running"

@@ -1026,14 +1026,19 @@ class MasterServo(_ServoRole):
         progress = device if isinstance(device, TaskProgress) else None
         dur_ns = int(cfg.master.duration_s * 1e9)
         timeout_ns = wd.timeout_ns
-        exit_ns = wd.timeout_ns + wd.ramp_ns + EXIT_GRACE_NS
+        exit_ns = wd.timeout_ns + wd.render_ns + wd.ramp_ns + EXIT_GRACE_NS
         ring = ch.ring
         push, wake = ring.push, self.wake_fd
         f_e = x_s = 0.0
         slave_mode = 0
         net = _NetworkView(self, "ramping the force to zero")
         gate = MasterForceGate(
-            wd, cfg.watchdog.timeout_ms, cfg.watchdog.ramp_ms, cfg.watchdog.resume_ms, log
+            wd,
+            cfg.watchdog.timeout_ms,
+            cfg.watchdog.ramp_ms,
+            cfg.watchdog.resume_ms,
+            log,
+            local_model=ctrl.local_model,
         )
         net_silent = False
         t_done = None
