@@ -47,16 +47,23 @@ class AdaptiveForceController:
         x_s: float,
         x_contact: float,
         fresh: bool = True,
+        feedforward: bool = True,
     ) -> float:
         """One control period: returns the new position command x_sd along the normal.
         A repeated reading (`fresh` False) is controlled on but not estimated on: the
-        gain's RLS keeps its k."""
+        gain's RLS keeps its k. `feedforward` False: the feedback term only, and the
+        feed-forward's filter starts again from zero (the slave while the master's force is
+        scaled: a command falling at the watchdog's ramp rate, fed forward, moves the robot
+        off the object before the force has followed)."""
         k_fc = self.rls.step(x_contact - x_s, f_e) if fresh else self.rls.k
-        # d f_sd/dt through a first-order filter: f_sd arrives as a staircase of messages.
-        raw = (f_sd - self.f_sd_prev) / dt
+        if feedforward:
+            # d f_sd/dt through a first-order filter: f_sd arrives as a staircase of messages.
+            raw = (f_sd - self.f_sd_prev) / dt
+            a = dt / (self.tau_ff + dt)
+            self.df_sd += a * (raw - self.df_sd)
+        else:
+            self.df_sd = 0.0
         self.f_sd_prev = f_sd
-        a = dt / (self.tau_ff + dt)
-        self.df_sd += a * (raw - self.df_sd)
         v = -(self.k_f * (f_sd - f_e) + self.df_sd / k_fc)
         if v > self.v_max:
             v = self.v_max

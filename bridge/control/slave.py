@@ -12,13 +12,13 @@ Adaptive scheme (Sec. III, Fig. 4 and 5):
   Four additions the paper does not cover:
   - While the master's watchdog scales its force (m2s `scale` < 1: the slave was silent to
     it for longer than the master renders its model through, and the force command ramps
-    to zero and back; or the device's forces are off), the slave in FORCE holds its
-    position: it neither follows the falling command off the object (measured before:
-    33 mm back, then a 7 N push and a 25 mm fall of the hand when the slave was heard
-    again) nor presses towards a force the handle no longer renders; its force stays what
-    it was. When the scale is back at 1, force control resumes from the measured force,
-    rate-limited. A low f_e is not a release while the scale is below 1, and for
-    `REGAIN_NS` after it is back at 1 only a command below f_sn releases.
+    to zero and back; or the device's forces are off), the slave in FORCE follows the
+    scaled command down (never a force the handle does not render) but no lower than a
+    touch (`TOUCH_F_SN`): it stays on the object, lightly, instead of retracting off
+    it (measured before: 33 mm back, then a 7 N push and a 25 mm fall of the hand when the
+    slave was heard again), and its force comes back with the scale, without a step. A low
+    f_e is not a release while the scale is below 1, and for `REGAIN_NS` after it is back
+    at 1 only a command below f_sn releases.
   - In HOLD_RELEASE, a master that goes on deeper by `REPRESS_M` than at the release is
     pressing on: FREE, and the contact is found again.
     Without these two, one stall of either side, or a light first touch, released the
@@ -75,6 +75,13 @@ touch, a dip, an object that gave way): the slave goes back to FREE and finds th
 again, instead of holding while the master renders nothing and the handle sinks. Well
 above hand tremor (tenths of a millimetre); at the tasks' 10-20 mm/s, 0.1-0.2 s of
 pressing on."""
+TOUCH_F_SN = 2.0
+"""While the master's scale is below 1, the slave's force command is at least this many
+f_sn (or the force measured when the scale fell, if less): a touch the operator does not
+feel (0.2 N with the default f_sn, within the 0.5 N the fault tests allow above the felt
+force), above f_sn, so it is no release, and twenty times the sensor's noise. Following the
+scaled command to zero took the robot off the object (19-33 mm) and made the resume a
+press from the air."""
 REGAIN_NS = 500_000_000
 """After the master's watchdog scale is back at 1, force control has this long to bring
 f_e back above f_sn (it retracted from the object while the command was scaled towards
@@ -170,9 +177,9 @@ class SlaveController:
         self._resume = False
         self.regain_until_ns = -1
         """Until then a low f_e in FORCE releases only with a low command (`REGAIN_NS`)."""
-        self.scaled_hold: Vec3 | None = None
-        """In FORCE while the master's scale is below 1: the position held (where the robot
-        was when the scale fell below 1); None otherwise."""
+        self.touch: float | None = None
+        """In FORCE while the master's scale is below 1: the least force command (N), the
+        touch that keeps the contact (`TOUCH_F_SN`); None otherwise."""
         self.seq = 0
         self.rejected_stale = 0
 
@@ -242,7 +249,6 @@ class SlaveController:
         master = self.master
         if self._resume:
             self._resume = False
-            self.scaled_hold = None  # a hold that goes on starts again from here
             if self.mode is _FORCE and master is not None:
                 self._start_force(x_s, f_e, master.f_md)
         if master is None:  # nothing commanded yet: stay where we are
@@ -303,28 +309,31 @@ class SlaveController:
                 return self.x_hold
         if self.mode is _FORCE:
             self._segment_step(x_s, f_e)
+            f_cmd = master.f_md
             if master.scale < 1.0:
                 # the master ramps its force for a silent slave (or its device's forces are
-                # off): hold where the robot is, neither retracting off the object (the
-                # fall on resume) nor pressing on towards a force the handle no longer
-                # renders (`scaled_hold`)
+                # off): follow the scaled command down, never pressing harder than the
+                # handle renders, but keep touching the object (`touch`), so that the
+                # contact, the model and the robot's place outlive the ramp; by feedback
+                # alone (the ramp fed forward took the robot off the object)
                 self.regain_until_ns = t_ns + REGAIN_NS
-                if self.scaled_hold is None:
-                    self.scaled_hold = p_s
-                return self.scaled_hold
-            if self.scaled_hold is not None:
-                # the scale is back at 1: force control resumes from the measured state
-                self.scaled_hold = None
-                self._start_force(x_s, f_e, master.f_md)
-            if f_e <= p.f_sn and (t_ns >= self.regain_until_ns or master.f_md <= p.f_sn):
-                self._leave_contact(_HOLD_RELEASE)
-                self.x_hold = p_s
-                self.x_sd_release = x_sd
-                return p_s
-            f_sd = master.f_md if self.f_limit is None else self.f_limit.step(master.f_md, dt)
+                if self.touch is None:
+                    self.touch = min(TOUCH_F_SN * p.f_sn, f_e)
+                if f_cmd < self.touch:
+                    f_cmd = self.touch
+            else:
+                self.touch = None
+                if f_e <= p.f_sn and (t_ns >= self.regain_until_ns or master.f_md <= p.f_sn):
+                    self._leave_contact(_HOLD_RELEASE)
+                    self.x_hold = p_s
+                    self.x_sd_release = x_sd
+                    return p_s
+            f_sd = f_cmd if self.f_limit is None else self.f_limit.step(f_cmd, dt)
             servo = self.force_servo
             if servo is None:
-                x_n = self.fc.step(dt, f_sd, f_e, x_s, self.x_contact, self.fresh)
+                x_n = self.fc.step(
+                    dt, f_sd, f_e, x_s, self.x_contact, self.fresh, self.touch is None
+                )
             else:
                 x_n = servo(f_sd, master.x_m)
             return with_normal(self.n, master.x_m, x_n)
@@ -355,7 +364,7 @@ class SlaveController:
         self.armed = False
         self.f_rest = math.inf
         self.regain_until_ns = -1  # a ramp of this contact says nothing about the next
-        self.scaled_hold = None
+        self.touch = None
 
     def _track(self, t_ns: int, x_s: float, f_e: float, master: MasterToSlave) -> Vec3:
         p = self.p

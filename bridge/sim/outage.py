@@ -90,7 +90,7 @@ class OutageRun:
     """The run's series: `master` (t_s, x_m, hand, f_m, f_md, scale, active, phase) at every
     master period (f_m: the rendered force, after the scale; hand: the operator's intended
     hand position along the normal), `slave` (t_s, x_s, f_e, f_e_true, holding: for the
-    master's silence, scaled_hold: for the master's scale below 1, mode, contact, x_sd) at
+    master's silence, ramped: in FORCE with the master's scale below 1, mode, contact, x_sd) at
     every slave period, the master's model `resets` (t_s, change of the
     rendered force), the cut's start and end (s; NaN: no cut) and the model rate limit
     (N/s)."""
@@ -155,7 +155,7 @@ SLAVE_COLUMNS = (
     "f_e",
     "f_e_true",
     "holding",
-    "scaled_hold",
+    "ramped",
     "mode",
     "contact",
     "x_sd",
@@ -249,7 +249,7 @@ def run_outage(cfg: OutageConfig) -> OutageRun:
                         tk.f_e,
                         along(world.sensor.true),
                         float(tk.holding),
-                        float(c.scaled_hold is not None),
+                        float(c.touch is not None),
                         float(tk.mode),
                         float(c.contact),
                         along(tk.x_sd),

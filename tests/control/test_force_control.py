@@ -147,3 +147,26 @@ def test_closed_loop_tracks_a_force_ramp_thanks_to_the_feed_forward(k_env):
     lag_feedback_only = rate / (K_F_FORCE_GAIN * k_env)
     assert max(during) < 0.1 * lag_feedback_only
     assert trace[-1][2] == pytest.approx(4.0, abs=2e-3)
+
+
+def test_without_feedforward_a_falling_command_moves_by_feedback_alone():
+    """`feedforward=False` (the slave while the master's force is scaled): the velocity is
+    -k_f (f_sd - f_e), the filter starts again from zero, and a later step with the feed-
+    forward on sees only the command's change from then."""
+    fc, ref = make(), make()
+    x_c, x_s = 0.0, -0.012
+    fc.start(x_s, 4.0)
+    ref.start(x_s, 4.0)
+    for i in range(1, 51):  # the command falls 4 N in 50 ms
+        f_sd = 4.0 - 0.08 * i
+        x0 = fc.x_sd
+        x = fc.step(DT, f_sd, 4.0, x_s, x_c, feedforward=False)
+        assert x - x0 == pytest.approx(-K_F_FORCE_GAIN * (f_sd - 4.0) * DT, rel=1e-12)
+        assert fc.df_sd == 0.0 and fc.f_sd_prev == f_sd
+        ref.step(DT, f_sd, 4.0, x_s, x_c)
+    # fed forward, the same fall moves the command much further up (off the object)
+    assert ref.x_sd - x_s > 3 * (fc.x_sd - x_s) > 0
+    # the feed-forward on again, the command now steady at 0 N: no kick from the fall before
+    # (its filter would have seen 4 N in one period had f_sd_prev not followed)
+    fc.step(DT, 0.0, 4.0, x_s, x_c)
+    assert fc.df_sd == 0.0

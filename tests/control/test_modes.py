@@ -13,7 +13,7 @@ import pytest
 from bridge.control.limits import SafetyLimits
 from bridge.control.master import MasterController, MasterMode
 from bridge.control.params import ControlParams, Scheme
-from bridge.control.slave import REGAIN_NS, REPRESS_M, SlaveController, SlaveMode
+from bridge.control.slave import REGAIN_NS, REPRESS_M, TOUCH_F_SN, SlaveController, SlaveMode
 from bridge.control.watchdog import ArrivalWatchdog
 from bridge.wire.messages import MasterToSlave, SlaveToMaster
 
@@ -364,48 +364,58 @@ def first(rows: list[Row], pred: Callable[[Row], bool], start: int = 0) -> int:
 # the command down, f_e fell below f_sn and the slave took it for a release. The master then
 # dropped its model with the operator still pressing, the slave held, and the operator fell
 # through to -190 mm with nothing rendered. Then (issue 24): the slave no longer released,
-# but it still followed the falling command off the object (33 mm measured in the services)
-# and pushed back in when the scale came back: the handle pushed 7 N, the hand fell 25 mm.
-# Now the slave holds where it is while the scale is below 1.
+# but it followed the command to zero, off the object (33 mm measured in the services), and
+# pressed back in from the air when the scale came back. Now it keeps a touch.
 @pytest.mark.parametrize("guarded", [False, True])
 @pytest.mark.parametrize("silent_s", [1.0, 2.0])
-def test_adaptive_watchdog_ramp_holds_the_contact(silent_s, guarded):
+def test_adaptive_watchdog_ramp_keeps_a_touch(silent_s, guarded):
     p = ControlParams()
-    path = press_and_hold(4.0)
-    i_silent = len(path) - int(3.0 / DT)
+    path = press_and_hold(5.0)
+    i_silent = len(path) - int(4.0 / DT)
     scales = watchdog_scales(len(path), i_silent, silent_s)
     limits = SafetyLimits.from_task(4.0, centre=(0.0, 0.0, 0.0)) if guarded else None
     rows, master, slave = run(p, path, lag_s=0.03, scale_at=scales.__getitem__, limits=limits)
     i_off = first(rows, lambda r: r.m2s.scale < 1.0)
     i_on = first(rows, lambda r: r.m2s.scale == 1.0, i_off)
+    touch = TOUCH_F_SN * p.f_sn
     # the case: the command fell with the scale, below f_sn
     assert min(r.m2s.f_md for r in rows[i_off:i_on]) < p.f_sn
-    # the slave held: one position command, where the robot was when the scale fell, and
-    # the force stayed what it was (the robot lags its command: it was at rest, holding)
-    held = rows[i_off]
-    assert all(r.cmd == held.x_s for r in rows[i_off:i_on])
+    # the slave followed it down, never pressing harder than before, to a touch: on the
+    # object (above f_sn) all along, and at the touch once the scale had been 0 a while
     f0 = rows[i_off - 1].f_e
-    assert max(abs(r.f_e - f0) for r in rows[i_off:i_on]) < 0.01
+    assert max(r.f_e for r in rows[i_off:i_on]) <= f0 + 1e-9
+    assert min(r.f_e for r in rows[i_off : i_on + 1]) > p.f_sn
+    i_zero = first(rows, lambda r: r.m2s.scale == 0.0, i_off)
+    i_up = first(rows, lambda r: r.m2s.scale > 0.0, i_zero)
+    assert rows[i_up - 1].f_e < 0.2 * f0
+    if i_up - i_zero > 1500:  # 1.5 s at scale 0: force control has settled at the touch
+        assert rows[i_up - 1].f_e == pytest.approx(touch, abs=0.02)
     # and the contact held: no release, the model kept rendering, the force came back
     assert distinct(r.slave_mode for r in rows) == SLAVE_SEQUENCE[:3]
     i_render = first(rows, lambda r: r.master_mode is MasterMode.RENDERING)
     assert all(r.master_mode is MasterMode.RENDERING for r in rows[i_render:])
     assert all(r.s2m.contact for r in rows[first(rows, lambda r: r.s2m.contact) :])
-    # without a step: force control restarts where the robot is, from the measured force
-    f = [r.f_e for r in rows]
-    after = max(abs(f[i + 1] - f[i]) for i in range(i_on - 1, len(f) - 1))
-    before = max(abs(f[i + 1] - f[i]) for i in range(i_off - 200, i_off - 1))
-    assert after <= before + 0.01
+    # without a step: over the master's ramp back up the slave's force changes no faster
+    # than the command does (plus the controller's lag: 10 %)
+    i_back = i_on + 300
+    df_e = max(
+        abs(b.f_e - a.f_e)
+        for a, b in zip(rows[i_on - 200 : i_back], rows[i_on - 199 : i_back + 1], strict=True)
+    )
+    df_md = max(
+        abs(b.m2s.f_md - a.m2s.f_md)
+        for a, b in zip(rows[i_on - 200 : i_back], rows[i_on - 199 : i_back + 1], strict=True)
+    )
+    assert df_e <= 1.1 * df_md
     assert rows[-1].f_e == pytest.approx(rows[-1].m2s.f_md, rel=0.05)
     assert slave.episode == 1
 
 
 def test_adaptive_release_during_the_watchdog_ramp_ends_the_contact_when_it_is_back():
-    """The operator lets go while the slave is silent to the master: the slave held during
-    the ramp (at the force it had, never more); with the scale back at 1 the command is
-    low, force control follows it down from the measured force, and the contact ends as
-    soon as f_e is below f_sn (not REGAIN_NS later: the command says the operator let
-    go); then FREE once the master is above."""
+    """The operator lets go while the slave is silent to the master: the slave kept a touch
+    during the ramp (never more than it pressed before); with the scale back at 1 the
+    command is low, which is a release as soon as f_e is below f_sn (not REGAIN_NS later:
+    the command says the operator let go); then FREE once the master is above."""
     p = ControlParams()
     path = press_and_hold(1.0)
     i_silent = len(path) - int(0.5 / DT)
@@ -416,12 +426,12 @@ def test_adaptive_release_during_the_watchdog_ramp_ends_the_contact_when_it_is_b
     i_off = first(rows, lambda r: r.m2s.scale < 1.0)
     i_on = first(rows, lambda r: r.m2s.scale == 1.0, i_off)
     f0 = rows[i_off - 1].f_e
-    assert max(r.f_e for r in rows[i_off:i_on]) < f0 + 0.01  # held, never pressed harder
-    assert min(r.f_e for r in rows[i_off:i_on]) > f0 - 0.01  # nor retracted
+    assert max(r.f_e for r in rows[i_off:i_on]) <= f0 + 1e-9  # never pressed harder
+    assert min(r.f_e for r in rows[i_off:i_on]) > p.f_sn  # kept a touch
     i_release = first(rows, lambda r: r.slave_mode is SlaveMode.HOLD_RELEASE)
-    assert i_release > i_on
-    assert rows[i_release - 1].f_e > p.f_sn >= rows[i_release].f_e
+    assert i_release >= i_on
     assert all(r.m2s.f_md <= p.f_sn for r in rows[i_on:i_release])
+    assert i_release - i_on < REGAIN_NS // DT_NS
     assert rows[-1].master_mode is MasterMode.IDLE
 
 
@@ -450,11 +460,9 @@ def test_adaptive_object_gone_after_the_watchdog_ramp_releases_after_regain(guar
     assert all(r.m2s.f_md > p.f_sn for r in rows[i_on:i_release])  # the operator presses
     # REGAIN_NS from the last period with the scale below 1
     assert i_release - (i_on - 1) == REGAIN_NS // DT_NS
-    # held while the scale was below 1 (the object went from under a robot holding still)
-    assert all(r.cmd == rows[i_off].x_s for r in rows[i_off:i_on])
     v_press = slave.fc.v_press
     travel = rows[i_gone].x_s - min(r.cmd for r in rows[i_gone:])
-    assert travel <= v_press * (i_release - i_on) * DT + 1e-9
+    assert travel <= v_press * (i_release - i_gone) * DT + 1e-9
     # then it goes no deeper: it holds where it is, or, if it went below the master's
     # position, follows the master back up in FREE
     deepest = rows[i_release - 1].cmd

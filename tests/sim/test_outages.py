@@ -6,7 +6,8 @@ was, its force never more than 0.5 N above its force at the start of the cut, th
 operator's hand (the handle) moves less than 5 mm, the model is not reset, the rendered
 force never changes faster than its rate limit. Measured before the render-through and the
 slave's hold (this harness, seed 0): the s2m cut took the slave 19.1 mm back, off the
-object (f_e 0 N), and the hand 12.2 mm down; the m2s cut was within the rules already."""
+object (f_e 0 N), and the hand 12.2 mm down; the m2s cut was within the rules already.
+Past the render-through the master ramps down and the slave keeps a touch (`TOUCH_F_SN`)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bridge.control.params import Scheme
+from bridge.control.params import ControlParams, Scheme
+from bridge.control.slave import TOUCH_F_SN
 from bridge.services.config import WatchdogConfig
 from bridge.sim.outage import Cut, OutageConfig, OutageRun, run_outage
 
@@ -56,8 +58,8 @@ def test_a_two_second_cut_during_the_hold(direction):
 
 
 def assert_held_still(r: OutageRun, column: str) -> None:
-    """The slave held (`column`: for the master's silence, or for its scale below 1) for
-    most of the cut, and while it held, its position and contact force stood still."""
+    """The slave held (`column`: for the master's silence) for most of the cut, and while
+    it held, its position and contact force stood still."""
     s = r.slave
     held = s[column] > 0.5
     t_held = s["t_s"][held]
@@ -66,49 +68,69 @@ def assert_held_still(r: OutageRun, column: str) -> None:
     assert np.ptp(s["f_e_true"][held]) < 0.01
 
 
-def test_the_same_cut_without_render_through_ramps_the_master_and_the_slave_holds():
-    """`render_ms = 0`: the master ramps its force down 50 ms into the cut. The slave holds
-    (in contact, within the rules), and the hand, pressing on a handle that gave way,
-    falls: what rendering the model through is for."""
+def test_the_same_cut_without_render_through_ramps_the_master_and_the_slave_keeps_a_touch():
+    """`render_ms = 0`: the master ramps its force down 50 ms into the cut, and the f_md it
+    sends with it. The slave follows it down, never pressing harder, to a touch: on the
+    object, the model kept, the force back with the scale. The hand, pressing on a handle
+    that gave way, falls: what rendering the model through is for."""
     r = run_outage(OutageConfig(cut=Cut("s2m", 2.0), render_ms=0.0))
-    f = check_rules(r)
+    f = r.figures()
+    print({k: round(v, 3) for k, v in f.items()})
     assert f["scale_min"] == 0.0
-    assert_held_still(r, "scaled_hold")
+    assert f["in_contact"], f
+    assert f["resets_before_release"] == 0 and f["model_active_throughout"], f
     assert f["hand_motion_mm"] > HAND_MM, f
+    s = r.slave
+    ramped = s["ramped"] > 0.5
+    in_cut = (s["t_s"] >= r.t_cut[0]) & (s["t_s"] <= r.t_cut[1])
+    i0 = int(np.searchsorted(s["t_s"], r.t_cut[0]))
+    assert s["f_e_true"][in_cut].max() <= s["f_e_true"][i0] + 0.05  # never pressed harder
+    # down to a touch, on the object (f_sn 0.1 N), not off it
+    touch = TOUCH_F_SN * ControlParams().f_sn
+    assert touch < s["f_e_true"][ramped].min() < touch + 0.1
+    # (after the cut the handle, which the hand had pushed 12 mm deeper, renders 7.5 N and
+    # the slave follows: tests/services/test_outages.py's rule, in the test below)
 
 
 @pytest.mark.parametrize("render_ms", [0.0, 5000.0])
 def test_a_cut_longer_than_the_render_through(render_ms):
-    """A 3 s s2m cut with render_ms 0 or 5000 (the default; it then renders 3 s): the slave
-    never presses harder while it holds, and never more than the operator felt in the
-    preceding 200 ms (or its force when the hold began) once it is back."""
+    """A 3 s s2m cut with render_ms 0 or 5000 (the default; it then renders 3 s). While
+    the master's scale is below 1 the slave never presses harder than when it fell, and
+    lightens to a touch within 1.5 s (by feedback: fed forward, the 50 ms ramp took the
+    robot off the object); otherwise its force is never more than 0.5 N above what the
+    operator felt in the preceding 200 ms, or, while it lightens and for 1 s after, above
+    its force when the scale fell (tests/services/test_outages.py's rule for a hold)."""
     r = run_outage(OutageConfig(cut=Cut("s2m", 3.0, after_hold_s=0.5), render_ms=render_ms))
     m, s = r.master, r.slave
-    held = s["scaled_hold"] > 0.5
-    assert held.any() == (render_ms == 0.0)
-    f_hold = None
-    t_end_hold = -np.inf
+    ramped = s["ramped"] > 0.5
+    assert ramped.any() == (render_ms == 0.0)
+    f_start = t_start = None
+    t_end_ramp = -np.inf
     worst = -np.inf
+    touch = TOUCH_F_SN * ControlParams().f_sn
     for i in range(len(s["t_s"])):
         t = s["t_s"][i]
-        if held[i] and (i == 0 or not held[i - 1]):
-            f_hold = s["f_e_true"][i]
-        if held[i]:
-            assert f_hold is not None and s["f_e_true"][i] <= f_hold + 0.05
-            t_end_hold = t + 1.0
+        if ramped[i] and (i == 0 or not ramped[i - 1]):
+            f_start, t_start = s["f_e_true"][i], t
+        if ramped[i]:
+            assert f_start is not None and t_start is not None
+            assert s["f_e_true"][i] <= f_start + 0.05
+            if t - t_start > 1.5:
+                assert s["f_e_true"][i] < touch + FORCE_N
+            t_end_ramp = t + 1.0
         j0 = max(0, int(np.searchsorted(m["t_s"], t - 0.2)) - 1)
         j1 = int(np.searchsorted(m["t_s"], t, side="right"))
-        if j1 <= j0:
-            continue
-        allowed = m["f_m"][j0:j1].max()
-        if t <= t_end_hold and f_hold is not None:
-            allowed = max(allowed, f_hold)
-        worst = max(worst, s["f_e_true"][i] - allowed)
-    assert worst <= 0.5
+        if j1 > j0:
+            allowed = m["f_m"][j0:j1].max()
+            if t <= t_end_ramp and f_start is not None:
+                allowed = max(allowed, f_start)
+            worst = max(worst, s["f_e_true"][i] - allowed)
+    assert worst <= FORCE_N
     rate = np.abs(np.diff(m["f_m"])) / np.diff(m["t_s"])
     # the model's limit, plus the watchdog's ramps of the largest force
     assert rate.max() <= r.model_rate_N_per_s + m["f_md"].max() / (r.cfg.ramp_ms * 1e-3)
-    assert r.figures()["resets_before_release"] == 0
+    f = r.figures()
+    assert f["resets_before_release"] == 0 and f["in_contact"], f
 
 
 def test_direct_reflection_does_not_render_through():
@@ -127,7 +149,7 @@ def test_without_a_cut_no_watchdog_ever_trips():
     assert r.watchdog_events == {"master": 0, "slave": 0}
     m = r.master
     assert (m["scale"][m["active"] > 0.5] == 1.0).all()
-    assert not (r.slave["scaled_hold"] > 0.5).any() and not (r.slave["holding"] > 0.5).any()
+    assert not (r.slave["ramped"] > 0.5).any() and not (r.slave["holding"] > 0.5).any()
 
 
 def test_runs_are_deterministic():
