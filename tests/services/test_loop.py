@@ -308,3 +308,41 @@ def test_force_gate_ramps_to_zero_on_silence_and_logs_unless_quiet():
         assert tripped == (
             [] if quiet else ["W slave silent for 50 ms: ramping the force to zero over 50 ms"]
         )
+
+
+def test_force_gate_renders_a_local_model_through_then_ramps_and_says_so():
+    from bridge.services.config import WatchdogConfig
+    from bridge.services.loop import MasterForceGate
+
+    cfg = WatchdogConfig()
+    lines: list[str] = []
+
+    class Log:
+        def warning(self, fmt, *a):
+            lines.append("W " + fmt % a)
+
+        def info(self, fmt, *a):
+            lines.append("I " + fmt % a)
+
+    ms = 1_000_000
+    gate = MasterForceGate(
+        cfg.make(), cfg.timeout_ms, cfg.ramp_ms, cfg.resume_ms, Log(), local_model=True
+    )
+    gate.scale(0, 0, True)
+    # a 2 s silence: the scale stays 1, and the return is logged as such
+    assert all(gate.scale(t * ms, 0, True) == 1.0 for t in range(1, 2000))
+    assert gate.scale(2000 * ms, 2000 * ms, True) == 1.0
+    # a silence past the render-through: 1 until timeout + render_ms, then the ramp
+    t0 = 2000
+    end = t0 + int(cfg.timeout_ms + cfg.render_ms + cfg.ramp_ms) + 10
+    scales = {t: gate.scale(t * ms, t0 * ms, True) for t in range(t0 + 1, end)}
+    assert scales[t0 + int(cfg.timeout_ms + cfg.render_ms)] == 1.0
+    assert scales[end - 1] == 0.0
+    assert lines == [
+        "W slave silent for 50 ms: rendering the local model for up to 5000 ms, "
+        "then ramping the force to zero over 50 ms",
+        "I slave is back: the local model was rendered throughout",
+        "W slave silent for 50 ms: rendering the local model for up to 5000 ms, "
+        "then ramping the force to zero over 50 ms",
+        "W slave silent for 5050 ms: ramping the force to zero over 50 ms",
+    ]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from bridge.net.pairing import QUIET_KINDS
+from bridge.services.config import WatchdogConfig
 from bridge.wire.messages import SCHEMA_VERSION, MasterToSlave, SlaveToMaster
 
 pytestmark = pytest.mark.slow  # every test here starts other processes
@@ -197,8 +198,13 @@ def test_watchdog_kill_slave_mid_contact_then_restart(pair_factory):
     t_kill = time.monotonic_ns()
     os.kill(pair.slave.pid, signal.SIGKILL)
     pair.slave.wait()
+    # the master renders its model through the silence first (`[watchdog] render_ms`: it
+    # does not know a silent slave from a dead one), then ramps
+    render_s = WatchdogConfig().render_ms * 1e-3
     st = pair.wait_master_state(
-        lambda s: s["watchdog"]["tripped"] and s["f_m"] == 0.0, 5, "zero force after the kill"
+        lambda s: s["watchdog"]["tripped"] and s["f_m"] == 0.0,
+        5 + render_s,
+        "zero force after the kill",
     )
     assert st["watchdog"]["events"] >= 1
     time.sleep(0.5)
@@ -224,9 +230,9 @@ def test_watchdog_kill_slave_mid_contact_then_restart(pair_factory):
     # comes at the first tick after the ramp time, however late the loop runs
     gap = np.max(np.diff(t[i_trip : i_zero + 1]), initial=0.0)
     assert t[i_zero] - t[i_trip] <= ramp_ns + gap + 1e6
-    # the trip follows the kill (by the 50 ms timeout on an idle machine; the bound here
-    # only says "promptly", the machine may be loaded)
-    assert t[i_trip] - t_kill <= 1e9
+    # the ramp follows the kill by the 50 ms timeout and the render-through (on an idle
+    # machine; the second here only says "promptly", the machine may be loaded), not before
+    assert render_s * 1e9 <= t[i_trip] - t_kill <= render_s * 1e9 + 1e9
     # force decays monotonically during the ramp (no jump up)
     ramp = series["f_m"][i_trip : i_zero + 1]
     assert np.all(np.diff(ramp) <= 1e-9)

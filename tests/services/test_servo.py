@@ -289,10 +289,12 @@ def _wait_gone(pid: int, timeout_s: float) -> bool:
     return False
 
 
-def _assert_ramped_to_zero(record: Path, n_before: int) -> None:
+def _assert_ramped_to_zero(record: Path, n_before: int, within_ticks: int = 1000) -> None:
     """Pressing before the fault; after it, the force rises at most until the silence is
-    seen (the watchdog's 50 ms, as for a silent slave), then ramps down (over its 50 ms:
-    tens of ticks of falling force, not a step) to zero, and the forces go off."""
+    seen (the watchdog's 50 ms, as for a silent slave, and its render-through when the
+    network process is stalled but there), then ramps down (over its 50 ms: tens of ticks
+    of falling force, not a step) to zero, and the forces go off, all within
+    `within_ticks` servo periods."""
     f, lines = forces(record)
     assert max(f[:n_before]) > 1.0  # it was pressing
     assert f[-1] == 0.0
@@ -304,8 +306,8 @@ def _assert_ramped_to_zero(record: Path, n_before: int) -> None:
     ramp = down[:last]
     assert np.all(np.diff(ramp) <= 1e-9)  # falling all the way
     assert len(ramp) >= 30  # a ramp of 50 ticks at 1 kHz (a step would be 1)
-    # the whole of it within a second of servo periods: silence seen, ramped, stopped
-    assert peak + last < 1000
+    # the whole of it within `within_ticks` servo periods: silence seen, ramped, stopped
+    assert peak + last < within_ticks
 
 
 @pytest.mark.slow
@@ -327,13 +329,22 @@ def test_network_stalled_the_servo_ramps_to_zero_and_exits(tmp_path, network_pro
     record = tmp_path / "device.txt"
     proc, servo_pid = network_proc(record)
     n_before = len(forces(record)[0])
+    t_stop = time.monotonic()
     os.kill(proc.pid, signal.SIGSTOP)
     try:
-        # a stale heartbeat: silence after 50 ms, zero after 100 ms, the end after 0.6 s
-        assert _wait_gone(servo_pid, 10.0)
+        # a stale heartbeat: silence after 50 ms, the model rendered through render_ms
+        # (5 s; a stalled sibling is silence, issue 24), zero 50 ms later, the end 0.5 s on
+        assert _wait_gone(servo_pid, 20.0)
+        t_gone = time.monotonic()
     finally:
         os.kill(proc.pid, signal.SIGCONT)
-    _assert_ramped_to_zero(record, n_before)
+    # not before the render-through (an order: a loaded machine only makes it later)
+    assert t_gone - t_stop >= config().watchdog.render_ms * 1e-3
+    f = np.array(forces(record)[0][n_before:])
+    # no fall while the model renders through (the handle presses on: it may rise)
+    peak = int(np.argmax(f))
+    assert np.all(np.diff(f[: peak + 1]) >= -1e-9) and f[peak] > 1.0
+    _assert_ramped_to_zero(record, n_before, within_ticks=len(f) + 1)
     log = (tmp_path / "network.log").read_text()
     assert "servo stopped: the network process was silent for" in log
 
