@@ -187,7 +187,12 @@ class MasterServo(ServoRole):
         slave_mode = 0
         net = self.net = NetworkView(self, "ramping the force to zero")
         gate = MasterForceGate(
-            wd, cfg.watchdog.timeout_ms, cfg.watchdog.ramp_ms, cfg.watchdog.resume_ms, log
+            wd,
+            cfg.watchdog.timeout_ms,
+            cfg.watchdog.ramp_ms,
+            cfg.watchdog.resume_ms,
+            log,
+            local_model=ctrl.local_model,
         )
         stalls = net.stalls
         t_done = None
@@ -210,9 +215,9 @@ class MasterServo(ServoRole):
                     show(msg.f_e)
             scale = gate.scale(
                 now,
-                None if net.parent_gone else net.last_arrival,
+                None if net.cut_off else net.last_arrival,
                 device.forces_enabled,
-                net.parent_gone,
+                net.cut_off,
             )
             self.forces_enabled = not gate.forces_off
             phase, window = (

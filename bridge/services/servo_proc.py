@@ -275,6 +275,9 @@ class NetworkView:
         """What the servo does when the network process is gone (the log line says it)."""
         self.beat = time.monotonic_ns() + SHIFT_NS
         self.parent_gone = False
+        self.stall_end: End | None = None
+        """Set once a stall passed the bound: the loop fails safe at once (no render-through)
+        and then ends with it."""
         self.last_arrival: int | None = None
         self._taken = 0
         wd = role.cfg.watchdog
@@ -298,8 +301,9 @@ class NetworkView:
         if (i & 63) == 0 and not self.parent_gone and os.getppid() != self.ppid:
             self.parent_gone = True
             log.warning("the network process is gone: %s", self.when_gone)
-        if self.stalls.step(now, self.beat):
-            return End("stall", self.stalls.describe(now)), None, 0
+        if self.stall_end is None and self.stalls.step(now, self.beat):
+            self.stall_end = End("stall", self.stalls.describe(now))
+            log.warning("%s: failing safe, then ending", self.stall_end.why)
         v = self.ch.inbound.read()
         if v is not None:
             self.last_arrival = v[2] or self.last_arrival
@@ -309,9 +313,17 @@ class NetworkView:
                     return None, self.ch.msg.build(v[3:]), v[1]
         return None, None, 0
 
+    @property
+    def cut_off(self) -> bool:
+        """The network process is gone, or stalled past the bound: no arrival counts any
+        more (the watchdog ramps at once, without rendering through)."""
+        return self.parent_gone or self.stall_end is not None
+
     def gone(self, safe: bool) -> End | None:
-        """The end once the network process is gone and the loop is `safe` (force ramped to
-        zero, robot holding)."""
+        """The end once the network process is gone or stalled past the bound and the loop
+        is `safe` (force ramped to zero, robot holding)."""
+        if self.stall_end is not None and safe:
+            return self.stall_end
         if self.parent_gone and safe:
             return End("gone", "the network process is gone")
         return None

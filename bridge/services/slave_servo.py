@@ -174,7 +174,7 @@ class SlaveServo(ServoRole):
             if why is not None:
                 return why
             self.net_stalls = net.stalls.count + (net.stalls.stalled_since is not None)
-            wd.step(now, None if net.parent_gone else net.last_arrival)
+            wd.step(now, None if net.cut_off else net.last_arrival)
             was_holding = st.holding
             p_s, f, fresh = readings()
             tk = st.tick(

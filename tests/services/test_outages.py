@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 from pairs import Pair
 
+from bridge.services.config import WatchdogConfig
+
 pytestmark = pytest.mark.slow
 
 MARGIN_N = 0.5
@@ -159,11 +161,11 @@ def test_a_stalled_network_process_is_silence_then_the_pair_presses_again(
     pair_factory, tmp_path, role, stall_s
 ):
     """SIGSTOP of a service's network process (its servo runs on): the other side and its
-    own servo see silence and fail safe (the master's force ramps to zero, the slave
-    holds); after SIGCONT the pair re-forms and presses again within 2 s, nothing is
-    restarted, the services end when asked with exit 0, and their final lines name the
-    stall. Measured before: the servos ended themselves 0.6 s into the stall and the run
-    ended "cleanly"."""
+    own servo see silence and fail safe (the master renders its model through
+    `[watchdog] render_ms`, then ramps its force to zero; the slave holds); after SIGCONT
+    the pair re-forms and presses again within 2 s, nothing is restarted, the services end
+    when asked with exit 0, and their final lines name the stall. Measured before: the
+    servos ended themselves 0.6 s into the stall and the run ended "cleanly"."""
     pair = long_hold(pair_factory, tmp_path)
     proc = pair.slave if role == "slave" else pair.master
     assert proc is not None
@@ -179,9 +181,15 @@ def test_a_stalled_network_process_is_silence_then_the_pair_presses_again(
     ms = pair.summary("master")
     m = series(pair.tmp / "master" / "series.csv")
     t_m = m["t_s"] + ms["t0_ns"] * 1e-9
-    # during the stall the operator felt nothing (the master's scale ramped to zero) ...
-    stalled = (t_m > t_cont - stall_s + 0.5) & (t_m < t_cont - 0.2)
-    assert stalled.any() and m["watchdog_scale"][stalled].max() == 0.0
+    # during the stall the master rendered its model through `render_ms` (5 s): the
+    # operator felt the contact (scale 1), then, in a longer stall, nothing (scale 0) ...
+    render_s = WatchdogConfig().render_ms * 1e-3
+    t_stop = t_cont - stall_s
+    through = (t_m > t_stop + 0.2) & (t_m < min(t_cont, t_stop + render_s) - 0.2)
+    assert through.any() and m["watchdog_scale"][through].min() == 1.0
+    if stall_s > render_s + 1.0:
+        ramped = (t_m > t_stop + render_s + 0.5) & (t_m < t_cont - 0.2)
+        assert ramped.any() and m["watchdog_scale"][ramped].max() == 0.0
     # ... and once it was over, the press again: the rendered force back above 2.5 N
     again = np.flatnonzero((t_m > t_cont) & (m["f_m"] > 2.5) & (m["watchdog_scale"] == 1.0))
     assert len(again), "the master never pressed again"
