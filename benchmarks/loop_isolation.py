@@ -1,13 +1,13 @@
-"""The master's haptic loop in the real job, old loop against new (issue 14), in one run.
+"""The master's haptic loop in the real job (issue 14), in one run.
 
 1. `ammt demo` (master and slave as two processes on 127.0.0.1, recording on, the
-   simulated operator's press, 50 ms each way) with `[master] isolation = "thread"` (the
-   loop beside Zenoh, the shim and the recorder in one interpreter) and "process" (the
-   servo process, `bridge.services.servo`), at 1 kHz and 4 kHz, alternating thread and
-   process so machine noise hits both alike. For each: the master's lateness p50/p99/max
-   over the whole run, its overrun fraction (of periods), the worst second (the 1-s window
-   with the most overruns, then the highest lateness p99) and what the servo was granted
-   (SCHED_FIFO, CPU).
+   simulated operator's press, 50 ms each way), the loop in its servo process
+   (`bridge.services.servo`), at 1 kHz and 4 kHz. The reference it was first measured
+   against, the loop as a thread beside Zenoh, the shim and the recorder (`isolation =
+   "thread"`), was removed in issue 24; its figures are in docs/architecture.md. For each:
+   the master's lateness p50/p99/max over the whole run, its overrun fraction (of
+   periods), the worst second (the 1-s window with the most overruns, then the highest
+   lateness p99) and what the servo was granted (SCHED_FIFO, CPU).
 2. The transport part of benchmarks/latency.py: raw zenoh-python against the services'
    path, with and without the MAC, at p50 (target: services + MAC <= 1.3x raw).
 
@@ -99,7 +99,7 @@ def main() -> None:
         tmp = args.keep or tmp_dir
         for rate in (1000.0, 4000.0):
             for k in range(args.rounds):
-                for iso in ("thread", "process"):
+                for iso in ("process",):
                     r = demo(Path(tmp) / f"{iso}-{rate:.0f}-{k}", iso, rate, args.duration)
                     print(line(iso, rate, r), flush=True)
     if not args.no_transport:

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
+import pytest
 
 from bridge.app.demo import (
     closing_lines,
+    demo_failures,
     merge_summaries,
     round_floats,
     timing_verdict,
@@ -254,3 +261,98 @@ def test_the_summary_says_where_the_messages_not_received_went():
     old_ms, old_ss = summaries()
     s = merge_summaries(old_ms, old_ss, "adaptive", 50.0, "press", master_rate_hz=1000.0)
     assert s["s2m_missing"] is None and s["m2s_after_last_received"] is None
+
+
+def test_pair_losses_re_pairs_and_stalls_of_both_sides_are_counted_over_the_whole_run():
+    ms, ss = summaries()
+    ms["pair_losses"] = {"count": 2, "longest_s": 1.5, "recent": [[3.0, 0.2], [7.5, 1.5]]}
+    ms["pairings"] = 3
+    # the slave's loss still open at its end is the master's stop, not a loss
+    ss["pair_losses"] = {"count": 1, "longest_s": 0.4, "recent": [[5.0, 0.4]], "open_s": 1.0}
+    ss["pairings"] = 2
+    ms["servo"] = {"network_stalls": {"count": 1, "longest_s": 3.2}}
+    ss["servo_stalls"] = {"count": 2, "longest_s": 0.3}
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press")
+    assert s["pair_losses"] == 3 and s["pair_loss_longest_s"] == 1.5
+    assert {(x["side"], x["t_s"]) for x in s["pair_loss_list"]} == {
+        ("master", 3.0),
+        ("master", 7.5),
+        ("slave", 5.0),
+    }
+    assert s["re_pairs"] == 3
+    assert (s["network_stalls"], s["network_stall_longest_s"]) == (1, 3.2)
+    assert (s["servo_stalls"], s["servo_stall_longest_s"]) == (2, 0.3)
+    why = demo_failures(s)
+    assert len(why) == 1 and "the pair was lost 3 times (longest 1.5 s" in why[0]
+    assert "master at t=7.5 s for 1.5 s" in why[0]
+    s["failures"] = why
+    assert closing_lines(s)[-1].startswith("demo: FAILED: the pair was lost 3 times")
+
+
+def test_a_master_whose_slave_went_silent_at_the_end_lost_the_pair():
+    ms, ss = summaries()
+    ms["pair_losses"] = {"count": 0, "longest_s": 0.0, "recent": [], "open_s": 2.0}
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press")
+    assert s["pair_losses"] == 1
+    assert "master at the end for 2 s" in demo_failures(s)[0]
+
+
+def test_a_run_without_losses_that_completed_its_task_has_no_failure():
+    ms, ss = summaries()
+    s = merge_summaries(ms, ss, "adaptive", 50.0, "press")
+    assert s["pair_losses"] == 0 and demo_failures(s) == []
+    ms["metrics"]["task_completed"] = False
+    assert demo_failures(merge_summaries(ms, ss, "adaptive", 50.0, "press")) == [
+        "the task did not complete"
+    ]
+
+
+@pytest.mark.slow
+def test_a_pair_loss_in_a_demo_is_named_and_the_demo_exits_1(tmp_path):
+    """The demo's slave network process is stopped for 1 s in the middle of the press: the
+    master's watchdog trips (the pair is lost), the run goes on and completes, and the
+    demo's verdict names the loss and exits 1. Before issue 24 such a run printed
+    `stable True` and exited 0."""
+    out = tmp_path / "demo"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "bridge", "demo", "--json", "-o", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    slave_log = out / "slave.log"
+    master_log = out / "master.log"
+    t_end = time.monotonic() + 120
+    while time.monotonic() < t_end and not (
+        master_log.exists() and "running" in master_log.read_text()
+    ):
+        time.sleep(0.1)
+    time.sleep(3.0)  # into the press
+    slave = [c for c in _children(p.pid) if "slave" in _cmdline(c) and "bridge" in _cmdline(c)]
+    assert len(slave) == 1, [(c, _cmdline(c)) for c in _children(p.pid)]
+    os.kill(slave[0], signal.SIGSTOP)
+    time.sleep(1.0)
+    os.kill(slave[0], signal.SIGCONT)
+    stdout, stderr = p.communicate(timeout=180)
+    assert p.returncode == 1, (stdout[-2000:], stderr[-2000:])
+    s = json.loads(stdout.strip().splitlines()[-1])
+    assert s["pair_losses"] >= 1 and s["pair_loss_longest_s"] > 0.5, s
+    assert any("the pair was lost" in f for f in s["failures"]), s["failures"]
+    assert "slave" in slave_log.read_text()
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as fh:
+            out += [int(c) for c in fh.read().split()]
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return fh.read().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""

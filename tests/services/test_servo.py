@@ -130,7 +130,8 @@ def test_a_short_run_has_its_open_window_as_worst():
 
 class PressingDevice(HapticDevice):
     """A handle pressed down at 20 mm/s (so the adaptive model's force grows) that writes
-    `f <normal force>` per tick, `enable 0/1` and `close` to `record`."""
+    `f <normal force> <the tick's time, ns>` per tick, `enable 0/1` and `close` to
+    `record`."""
 
     def __init__(self, record: str, fail_open: bool = False, fail_zero: bool = False) -> None:
         self.record = record
@@ -139,6 +140,7 @@ class PressingDevice(HapticDevice):
         """Refuse the zero force once a force was rendered (a device failing at the end)."""
         self.pushed = False
         self.t0: int | None = None
+        self.t_ns = 0
         self.p = (0.0, 0.0, 0.0)
 
     def open(self) -> None:
@@ -153,6 +155,7 @@ class PressingDevice(HapticDevice):
 
     def poll(self, t_ns: int) -> None:
         self.t0 = self.t0 or t_ns
+        self.t_ns = t_ns
         self.p = (0.0, 0.0, -min(0.02 * (t_ns - self.t0) * 1e-9, 0.02))
 
     def position(self):
@@ -165,7 +168,7 @@ class PressingDevice(HapticDevice):
         if self.fail_zero and self.pushed and f[2] == 0.0:
             raise DeviceError("the test's device refuses the zero force")
         self.pushed = self.pushed or f[2] > 0.0
-        self.fh.write(f"f {f[2]:.6f}\n")
+        self.fh.write(f"f {f[2]:.6f} {self.t_ns}\n")
 
     def enable_force(self, on: bool) -> None:
         self.fh.write(f"enable {int(on)}\n")
@@ -255,6 +258,12 @@ def forces(record: Path) -> tuple[list[float], list[str]]:
     return [float(x.split()[1]) for x in lines if x.startswith("f ")], lines
 
 
+def force_times(record: Path) -> np.ndarray:
+    """The tick time (s) of each force line, as `forces` lists them."""
+    lines = record.read_text().splitlines()
+    return np.array([int(x.split()[2]) * 1e-9 for x in lines if x.startswith("f ")])
+
+
 def gone(pid: int) -> bool:
     """Ended (a zombie whose parent died counts: it runs no more)."""
     try:
@@ -320,7 +329,10 @@ def _assert_ramped_to_zero(record: Path, n_before: int, within_ticks: int = 1000
     last = int(np.flatnonzero(down > 0)[-1]) + 1 if np.any(down > 0) else 0
     ramp = down[:last]
     assert np.all(np.diff(ramp) <= 1e-9)  # falling all the way
-    assert len(ramp) >= 30  # a ramp of 50 ticks at 1 kHz (a step would be 1)
+    # a ramp over the watchdog's 50 ms (a step would be one tick): by the ticks' own times,
+    # since a loaded machine runs fewer ticks in it (overruns), not a shorter ramp
+    t = force_times(record)[n_before:]
+    assert len(ramp) >= 3 and t[peak + last] - t[peak] >= 0.04
     # the whole of it within `within_ticks` servo periods: silence seen, ramped, stopped
     assert peak + last < within_ticks
 
@@ -365,7 +377,8 @@ def test_network_stalled_the_servo_ramps_to_zero_holds_and_resumes(tmp_path, net
     assert len(during) > 100 and during[-1] == 0.0  # still ticking, rendering zero
     peak = int(np.argmax(during))
     first_zero = peak + int(np.flatnonzero(during[peak:] == 0.0)[0])
-    assert first_zero - peak >= 30  # a ramp over 50 ticks, not a step
+    t = force_times(record)[n_before:]
+    assert t[first_zero] - t[peak] >= 0.04  # a ramp over the watchdog's 50 ms, not a step
     assert np.all(during[first_zero:] == 0.0)  # no force while the stall lasts
     # back: the feeder offers messages again and the force comes back (ramped up)
     t_end = time.monotonic() + 20
