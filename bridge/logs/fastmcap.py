@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import struct
 import sys
+import tempfile
 import zlib
 from array import array
 from concurrent.futures import ThreadPoolExecutor
@@ -89,7 +90,10 @@ class McapWriter:
         """channel id -> [log_time, offset, log_time, offset, ...] of the open chunk."""
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        self._chunk_indexes: IO[bytes] | None = None
+        """The summary's chunk index records, serialised, in an anonymous temporary file
+        (opened at the first chunk): one a chunk, a chunk at least every second of a
+        recorder's run, so kept in memory they grow without bound (about 1 kB a chunk)."""
         self._metadata_indexes: list[MetadataIndex] = []
         self._counts: dict[int, int] = {}
         self._t_min: int | None = None
@@ -229,7 +233,9 @@ class McapWriter:
             parts += (part, body)
             n += len(part) + len(body)
         self._write(b"".join(parts))
-        self._chunk_indexes.append(
+        if self._chunk_indexes is None:
+            self._chunk_indexes = tempfile.TemporaryFile()
+        index = self._record(
             ChunkIndex(
                 message_start_time=t_lo,
                 message_end_time=t_hi,
@@ -242,6 +248,7 @@ class McapWriter:
                 uncompressed_size=len(raw),
             )
         )
+        self._chunk_indexes.write(index)
         self._n_chunks += 1
         self._t_min = t_lo if self._t_min is None else min(self._t_min, t_lo)
         self._t_max = max(self._t_max, t_hi)
@@ -251,6 +258,15 @@ class McapWriter:
         self._close_chunk()
         self._write_pending()
         self._fh.flush()
+
+    def _spooled_chunk_indexes(self) -> bytes:
+        """Every chunk index record so far, in order (the temporary file is closed)."""
+        fh, self._chunk_indexes = self._chunk_indexes, None
+        if fh is None:
+            return b""
+        with fh:
+            fh.seek(0)
+            return fh.read()
 
     def finish(self) -> None:
         """The last chunk, data end, summary (schemas, channels, statistics, chunk and
@@ -281,7 +297,7 @@ class McapWriter:
                     )
                 ),
             ),
-            (Opcode.CHUNK_INDEX, b"".join(self._record(i) for i in self._chunk_indexes)),
+            (Opcode.CHUNK_INDEX, self._spooled_chunk_indexes()),
             (
                 Opcode.METADATA_INDEX,
                 b"".join(self._record(i) for i in self._metadata_indexes),
