@@ -170,10 +170,13 @@ class RowRing:
         _COUNT.pack_into(self.buf, self.off, w + 1)
         return True
 
-    def pop_all(self) -> list[tuple[tuple[Any, ...], bytes]]:
-        """Every row written since the last call, oldest first: (values, payload)."""
+    def pop_all(self, limit: int | None = None) -> list[tuple[tuple[Any, ...], bytes]]:
+        """Every row written since the last call, oldest first: (values, payload); at most
+        `limit` of them (the rest stay for the next call)."""
         w = _COUNT.unpack_from(self.buf, self.off)[0]
         r = self._r
+        if limit is not None:
+            w = min(w, r + limit)
         out = []
         row, buf = self.row, self.buf
         while r < w:
@@ -573,10 +576,12 @@ class Servo:
                 self.relay_log()
             dead = sentinel in r
             self.ch.beat()
-            rows = self.ch.ring.pop_all()
-            for i in range(0, len(rows), 64):  # a backlog: beat between its parts
+            # a backlog (up to RING_ROWS: 16 s of the master's) in parts, popped one at a time: beat
+            # between them, and never all of it as objects at once (a 16k-row list was a
+            # 10-20 MB peak after each stall, that the heap kept: memory rose with stalls)
+            while rows := self.ch.ring.pop_all(limit=64):
                 try:
-                    self.on_rows(rows[i : i + 64])
+                    self.on_rows(rows)
                 except Exception:  # the run's record must not stop the heartbeat
                     log.exception("handling the servo's rows failed")
                 self.ch.beat()

@@ -741,3 +741,47 @@ def test_threads_started_at_sched_fifo_keep_it_and_the_caller_returns():
         "go.set(); [t.join() for t in ts]\n"
     )
     assert out == "SCHED_FIFO 60|True|SCHED_OTHER (not asked)|True|True"
+
+
+def test_a_full_ring_is_popped_in_parts_without_its_whole_backlog_in_memory():
+    import tracemalloc
+
+    layout = sv.master_layout()
+    cap = sv.RING_ROWS
+    payload = bytes(range(100))
+
+    def full_ring():
+        import struct
+
+        stride = sv._round8(struct.calcsize("<" + layout.row_fmt + "H") + 120)
+        buf = memoryview(bytearray(sv.RowRing.HEADER + cap * stride))
+        ring = sv.RowRing(buf, 0, layout.row_fmt, cap, 120)
+        row = tuple(0 if c in "q?" else 0.5 for c in layout.row_fmt.replace("3d", "ddd"))
+        for i in range(cap):
+            assert ring.push((i, *row[1:]), payload)
+        return ring
+
+    def peak(pop) -> tuple[int, list[int]]:
+        ring = full_ring()
+        seen: list[int] = []
+        tracemalloc.start()
+        try:
+            pop(ring, seen)
+            return tracemalloc.get_traced_memory()[1], seen
+        finally:
+            tracemalloc.stop()
+
+    def at_once(ring, seen):
+        seen += [v[0] for v, _ in ring.pop_all()]
+
+    def in_parts(ring, seen):
+        while rows := ring.pop_all(limit=64):
+            seen += [v[0] for v, p in rows if p == payload]
+
+    whole, got_whole = peak(at_once)
+    parts, got_parts = peak(in_parts)
+    assert got_parts == got_whole == list(range(cap))
+    # the reference is the same backlog popped at once (several MB); in parts the peak is
+    # about one part's (the seen list of ints aside)
+    print(f"peak: at once {whole / 2**20:.1f} MB, in parts {parts / 2**20:.2f} MB")
+    assert parts < whole / 10, (parts, whole)
