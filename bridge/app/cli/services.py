@@ -129,6 +129,9 @@ def cmd_service(args: argparse.Namespace) -> int:
     cfg = load_service_config(args, role)
     refuse_real_drivers_without_key(cfg, role, args.insecure)
     log = setup_logging(role, args.verbose)
+    from bridge.services.memtrace import start_from_env
+
+    start_from_env(role)  # AMMT_TRACEMALLOC=DIR: the memory-growth diagnostic
     stop = stop_on_signals()
     out = Path(args.out) if args.out else None
     if role == "master":
