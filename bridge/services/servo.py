@@ -229,10 +229,12 @@ class Servo:
                 self.relay_log()
             dead = sentinel in r
             self.ch.beat()
-            rows = self.ch.ring.pop_all()
-            for i in range(0, len(rows), 64):  # a backlog: beat between its parts
+            # a backlog (up to RING_ROWS: 16 s of the master's) in parts, popped one at a
+            # time: beat between them, and never all of it as objects at once (a 16k-row
+            # list was a 10-20 MB peak after each stall, that the heap kept)
+            while rows := self.ch.ring.pop_all(limit=64):
                 try:
-                    self.on_rows(rows[i : i + 64])
+                    self.on_rows(rows)
                 except Exception:  # the run's record must not stop the heartbeat
                     log.exception("handling the servo's rows failed")
                 self.ch.beat()

@@ -170,10 +170,13 @@ class RowRing:
         _COUNT.pack_into(self.buf, self.off, w + 1)
         return True
 
-    def pop_all(self) -> list[tuple[tuple[Any, ...], bytes]]:
-        """Every row written since the last call, oldest first: (values, payload)."""
+    def pop_all(self, limit: int | None = None) -> list[tuple[tuple[Any, ...], bytes]]:
+        """Every row written since the last call, oldest first: (values, payload); at most
+        `limit` of them (the rest stay for the next call)."""
         w = _COUNT.unpack_from(self.buf, self.off)[0]
         r = self._r
+        if limit is not None:
+            w = min(w, r + limit)
         out = []
         row, buf = self.row, self.buf
         while r < w:
