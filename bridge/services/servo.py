@@ -45,13 +45,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from bridge.services.realtime import (  # noqa: F401 - the servo's helpers, as before
-    leave_realtime,
-    lock_memory,
-    raise_io_threads,
-    realtime,
-    start_realtime_threads,
-)
 from bridge.services.servo_proc import (
     BEAT_NS,
     FAILED,
