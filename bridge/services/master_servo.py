@@ -5,25 +5,19 @@ the network process: its status record and its ring row (the `MasterTick` and
 from __future__ import annotations
 
 import dataclasses
-import gc
 import math
 import os
 from typing import Any
 
 from bridge.control.station import MasterTick
-from bridge.services.realtime import leave_realtime
 from bridge.services.servo_proc import (
     EXTRAS_EVERY_NS,
-    FINISHED,
-    READY,
     RUNNING,
-    STARTING,
     STATUS_EVERY,
     NetworkView,
     ServoRole,
     ServoSpec,
     log,
-    log_directly,
 )
 from bridge.services.shm import Channel, Layout
 from bridge.services.stall import End
@@ -136,37 +130,23 @@ class MasterServo(ServoRole):
             )
         )
 
-    def run(self) -> None:
-        device = self.spec.make_device()
-        self.write_status(STARTING)
-        with device:
-            try:
-                self.write_status(READY)
-                if self._wait_go():
-                    self._realtime(self.loop, self.cfg.master, [device])
-                    self._write_extras()
-                    device.enable_force(True)
-                    try:
-                        reason = self._loop(device)
-                    finally:
-                        try:
-                            device.set_force((0.0, 0.0, 0.0))
-                        finally:  # forces off even when the device refused the zero
-                            try:
-                                device.enable_force(False)
-                            finally:
-                                leave_realtime(self.io_threads)
-                                gc.enable()
-                                log_directly(f"{self.spec.role}-servo")
-                    self.extras["end"] = reason.why
-                    self.extras["end_kind"] = reason.kind
-                    log.info("servo stopped: %s; forces off", reason.why)
-                else:
-                    self.extras["end"] = "stopped before the start"
-                    self.extras["end_kind"] = "stop"
-            finally:
-                self._write_extras()
-        self.write_status(FINISHED)
+    safe_state = "forces off"
+
+    def open_devices(self) -> list[Any]:
+        return [self.spec.make_device()]
+
+    def loop_config(self) -> Any:
+        return self.cfg.master
+
+    def start(self, devices: list[Any]) -> None:
+        devices[0].enable_force(True)
+
+    def make_safe(self, devices: list[Any]) -> None:
+        device = devices[0]
+        try:
+            device.set_force((0.0, 0.0, 0.0))
+        finally:  # forces off even when the device refused the zero
+            device.enable_force(False)
 
     def _loop(self, device: Any) -> End:
         from bridge.control.params import along

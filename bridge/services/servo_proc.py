@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from bridge.services.realtime import lock_memory, raise_io_threads, realtime
+from bridge.services.realtime import leave_realtime, lock_memory, raise_io_threads, realtime
 from bridge.services.shm import Channel, Layout
 from bridge.services.stall import End, StallWatch
 from bridge.wire.clock import SHIFT_NS
@@ -191,6 +191,8 @@ class ServoRole:
         """The I/O threads `_realtime` raised (`raise_io_threads`)."""
         self.station: Any = None
         """The role's tick object (`MasterStation`, `SlaveStation`)."""
+        self.loop: Any = None
+        """The role's `PeriodicLoop`."""
         self.net: NetworkView | None = None
         """The view of the network process, while the loop runs."""
 
@@ -198,6 +200,60 @@ class ServoRole:
     def layout() -> Layout:
         """What this role's shared memory holds."""
         raise NotImplementedError
+
+    safe_state = ""
+    """What `make_safe` leaves the devices in, for the last log line."""
+
+    def open_devices(self) -> list[Any]:
+        """The role's devices (not open yet), in the order they are opened."""
+        raise NotImplementedError
+
+    def loop_config(self) -> Any:
+        """The role's loop table (`[master]`, `[slave]`): its real-time settings."""
+        raise NotImplementedError
+
+    def start(self, devices: list[Any]) -> None:
+        """Just before the first period (the master turns its forces on)."""
+
+    def make_safe(self, devices: list[Any]) -> None:
+        """Whatever ended the loop: forces off, the robot holding."""
+        raise NotImplementedError
+
+    def _loop(self, *devices: Any) -> End:
+        raise NotImplementedError
+
+    def run(self) -> None:
+        """Open the devices (nothing commanded), wait for go, the real-time set-up, the loop;
+        whatever ends it, the devices are made safe first, the process leaves real time,
+        then the end is reported (`extras` "end", "end_kind")."""
+        devices = self.open_devices()
+        self.write_status(STARTING)
+        with contextlib.ExitStack() as opened:
+            for d in devices:
+                opened.enter_context(d)
+            try:
+                self.write_status(READY)
+                if self._wait_go():
+                    self._realtime(self.loop, self.loop_config(), devices)
+                    self._write_extras()
+                    self.start(devices)
+                    try:
+                        end = self._loop(*devices)
+                    finally:
+                        try:
+                            self.make_safe(devices)
+                        finally:
+                            leave_realtime(self.io_threads)
+                            gc.enable()
+                            log_directly(f"{self.spec.role}-servo")
+                    self.extras["end"], self.extras["end_kind"] = end.why, end.kind
+                    log.info("servo stopped: %s; %s", end.why, self.safe_state)
+                else:
+                    self.extras["end"] = "stopped before the start"
+                    self.extras["end_kind"] = "stop"
+            finally:
+                self._write_extras()
+        self.write_status(FINISHED)
 
     def _write_extras(self) -> None:
         self.extras["limits"] = self.station.ctrl.limit_counts()
@@ -207,9 +263,6 @@ class ServoRole:
         self.ch.write_extras(self.extras)
 
     def write_status(self, state: int) -> None:
-        raise NotImplementedError
-
-    def run(self) -> None:
         raise NotImplementedError
 
     def _wait_go(self) -> bool:

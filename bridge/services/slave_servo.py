@@ -5,24 +5,17 @@ the network process: its status record and its ring row (the `SlaveTick` and
 from __future__ import annotations
 
 import dataclasses
-import gc
 import os
 from typing import Any
 
 from bridge.control.station import SlaveTick
-from bridge.services.realtime import leave_realtime
 from bridge.services.servo_proc import (
     EXTRAS_EVERY_NS,
-    FINISHED,
-    READY,
     RUNNING,
-    STARTING,
     STATUS_EVERY,
     NetworkView,
     ServoRole,
     ServoSpec,
-    log,
-    log_directly,
 )
 from bridge.services.shm import Channel, Layout
 from bridge.services.stall import End
@@ -119,33 +112,16 @@ class SlaveServo(ServoRole):
             )
         )
 
-    def run(self) -> None:
-        robot, sensor = self.spec.make_device()
-        self.write_status(STARTING)
-        with robot, sensor:
-            try:
-                self.write_status(READY)
-                if self._wait_go():
-                    self._realtime(self.loop, self.cfg.slave, [robot, sensor])
-                    self._write_extras()
-                    try:
-                        reason = self._loop(robot, sensor)
-                    finally:
-                        try:
-                            robot.hold()
-                        finally:
-                            leave_realtime(self.io_threads)
-                            gc.enable()
-                            log_directly(f"{self.spec.role}-servo")
-                    self.extras["end"] = reason.why
-                    self.extras["end_kind"] = reason.kind
-                    log.info("servo stopped: %s; the robot holds", reason.why)
-                else:
-                    self.extras["end"] = "stopped before the start"
-                    self.extras["end_kind"] = "stop"
-            finally:
-                self._write_extras()
-        self.write_status(FINISHED)
+    safe_state = "the robot holds"
+
+    def open_devices(self) -> list[Any]:
+        return list(self.spec.make_device())  # the robot, then its sensor
+
+    def loop_config(self) -> Any:
+        return self.cfg.slave
+
+    def make_safe(self, devices: list[Any]) -> None:
+        devices[0].hold()
 
     def _loop(self, robot: Any, sensor: Any) -> End:
         from bridge.control.params import along
