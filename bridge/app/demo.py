@@ -820,7 +820,7 @@ def merge_summaries(
         "master_overrun_fraction": (loop.get("run") or {}).get("overrun_fraction"),
         "master_worst_second": _worst(loop),
         "steal_ms": (loop.get("run") or {}).get("steal_ms"),
-        "master_isolation": ms.get("isolation", "thread"),
+        "master_isolation": ms.get("isolation", "process"),
         "master_servo": {
             k: v
             for k, v in (ms.get("servo") or {}).items()

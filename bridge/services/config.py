@@ -159,7 +159,7 @@ class MasterLoopConfig:
     spin only burns the CPU the network process needs (4 kHz, measured here: p99 lateness
     3-10 us with 20-400 us of spin, 63 % of a core at 400 us, 33 % at 50 us)."""
     net_rt_priority: int = 60
-    """isolation = "process": the network process's message-path threads (Zenoh's rx, tx,
+    """The network process's message-path threads (Zenoh's rx, tx,
     acc and net threads, the subscriber's callback, the servo's drain, the link shim) ask
     for SCHED_FIFO at this priority (1-99, below servo_rt_priority; 0: not asked), the
     rest of it (recorder, status, logging) stays at normal priority

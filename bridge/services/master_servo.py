@@ -77,9 +77,9 @@ def master_layout() -> Layout:
 
 
 class MasterServo(ServoRole):
-    """The master's haptic loop in the servo process: the device, `MasterStation.tick`
-    (the control laws of `bridge.control`, unchanged), the `PeriodicLoop` and the arrival
-    watchdog, as the in-process loop of `MasterService._loop` does them."""
+    """The master's haptic loop (the only one): the device, `MasterStation.tick` (the
+    control laws of `bridge.control`, as the simulator runs them), the `PeriodicLoop`, and
+    the arrival watchdog through `MasterForceGate` (render-through, then the ramp)."""
 
     def __init__(self, spec: ServoSpec, ch: Channel, wake_fd: int, stop: dict) -> None:
         from bridge.control.station import MasterStation

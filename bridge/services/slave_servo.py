@@ -66,10 +66,10 @@ def slave_layout() -> Layout:
 
 
 class SlaveServo(ServoRole):
-    """The slave's control loop in the servo process: the robot and its force sensor,
-    `SlaveStation.tick` (unchanged), the `PeriodicLoop` at the robot's rate and the arrival
-    watchdog (silence: the robot holds), as `SlaveService._loop` does them; telemetry and
-    the log lines about the master's silence stay in the network process."""
+    """The slave's control loop (the only one): the robot and its force sensor,
+    `SlaveStation.tick` (as the simulator runs it), the `PeriodicLoop` at the robot's rate
+    and the arrival watchdog (silence: the robot holds); telemetry and the log lines about
+    the master's silence stay in the network process."""
 
     def __init__(self, spec: ServoSpec, ch: Channel, wake_fd: int, stop: dict) -> None:
         from bridge.control.station import SlaveStation
