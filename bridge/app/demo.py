@@ -736,6 +736,8 @@ def _pair_record(ms: dict, ss: dict) -> dict[str, Any]:
             {"side": side, "t_s": t, "s": d} for side, t, d in sorted(losses, key=str)
         ],
         "re_pairs": max(0, ms.get("pairings", 1) - 1) + max(0, ss.get("pairings", 1) - 1),
+        "short_silences": sum((s.get("pair_losses") or {}).get("blips", 0) for s in (ms, ss)),
+        "master_end": (ms.get("servo") or {}).get("end"),
         "network_stalls": net[0],
         "network_stall_longest_s": net[1],
         "servo_stalls": servo[0],
@@ -749,10 +751,11 @@ def _when(t_s: float | None) -> str:
 
 def demo_failures(summary: dict) -> list[str]:
     """Why a demo whose services both ended cleanly still did not show a working pair: its
-    task did not complete, or its pair was lost (each loss: the peer silent for longer than
-    the watchdog's timeout)."""
+    task did not complete (unless its `--duration` ended it first), or its pair was lost
+    (a silence of `PAIR_LOSS_NS` past the watchdog's timeout: `bridge.services.stall`)."""
     why = []
-    if not summary.get("task_completed"):
+    # a run cut short by its --duration ended as asked: its task is not expected to be done
+    if not summary.get("task_completed") and summary.get("master_end") != "duration reached":
         why.append("the task did not complete")
     n = summary.get("pair_losses") or 0
     if n:

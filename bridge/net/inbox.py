@@ -148,6 +148,9 @@ class Inbox(Generic[T]):
                 "%s: rejected a message (%s); further rejects of this kind are only counted",
                 self.name,
                 detail,
+                # once per kind already: the services' repeat filter lets each kind through
+                # (bridge.services.lograte.ONCE_ATTR)
+                extra={"logged_once": True},
             )
 
     def take(self) -> T | None:

@@ -222,6 +222,34 @@ class ServiceBase:
     def _run(self, stop) -> dict:
         raise NotImplementedError
 
+    peer_left = False
+    """The peer's liveliness token went away (it stopped, died or its session closed), set
+    by `watch_peer`'s subscriber; a peer that comes back clears it."""
+
+    def watch_peer(self, ep: Endpoint, servo: Any) -> None:
+        """Follow the peer's liveliness token: `peer_left`, and the servo told (a dead peer's
+        silence is not rendered through). A token proves nothing here: its going only makes
+        this side fail safe sooner."""
+        peer = "slave" if self.role == "master" else "master"
+
+        def on_token(sample) -> None:
+            self.peer_left = str(getattr(sample, "kind", "")).upper().endswith("DELETE")
+            servo.peer_gone(self.peer_left)
+
+        try:
+            self._peer_token_sub = ep.session.liveliness().declare_subscriber(
+                ep.keys.alive(peer), on_token
+            )
+        except Exception as e:  # without it, a dead peer is a silence like any other
+            logging.getLogger(f"ammt.{self.role}").debug(
+                "cannot watch the %s's liveliness token: %s", peer, e
+            )
+
+    def unwatch_peer(self) -> None:
+        sub = self.__dict__.pop("_peer_token_sub", None)
+        if sub is not None:
+            sub.undeclare()
+
     def ended_by(self, stop: threading.Event) -> End:
         """Why the servo ended (its report), as the run's end."""
         rep = self.servo_report
@@ -363,6 +391,7 @@ def final_line(summary: dict, end: End | None) -> str:
         f"network stalls {net.get('count', 0)} (longest {net.get('longest_s', 0):g} s)",
         f"servo stalls {own.get('count', 0)} (longest {own.get('longest_s', 0):g} s)",
         f"pair losses {losses.get('count', 0)} (longest {losses.get('longest_s', 0):g} s)",
+        f"short silences {losses.get('blips', 0)}",
         f"re-pairs {max(0, summary.get('pairings', 0) - 1)}",
         f"watchdog events {wd.get('events', 0)}",
         f"overruns {loop.get('overruns', 0)}",

@@ -74,6 +74,12 @@ def _text(msg: object, args: object) -> str:
     return text
 
 
+ONCE_ATTR = "logged_once"
+"""A record with this attribute true (`log.warning(..., extra={"logged_once": True})`) is
+one its caller logs once per kind already (the inbox's first reject of each kind): it
+always passes, so that distinct kinds of one template are not counted as repeats."""
+
+
 class RepeatFilter(logging.Filter):
     """Lets the first record of each (logger, message) through, counts its repeats for
     `window_s` seconds, then writes one "... N more in W s: <message>" line (see the module
@@ -109,7 +115,7 @@ class RepeatFilter(logging.Filter):
         _LIVE.add(self)
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if getattr(record, SUMMARY_ATTR, False):
+        if getattr(record, SUMMARY_ATTR, False) or getattr(record, ONCE_ATTR, False):
             return True
         now = self.clock()
         if record.levelno < self.level:

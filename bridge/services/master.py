@@ -30,6 +30,7 @@ from bridge.services.master_servo import MasterServoStatus, master_layout
 from bridge.services.rtpath import start_message_path
 from bridge.services.servo import FINISHED, STATE_NAMES, LoopView, Servo, ServoError
 from bridge.services.spool import RowSpool
+from bridge.services.stall import PAIR_LOSS_NS
 from bridge.wire.messages import SlaveToMaster
 from bridge.wire.units import F_TARGET
 from devices.interfaces import HapticDevice
@@ -207,6 +208,7 @@ class MasterService(ServiceBase):
                         target=self._repair, args=(ep, stop), name="master-pairing", daemon=True
                     )
                     pairer.start()
+                    self.watch_peer(ep, servo)
                     slog = self.slog
                     if slog is not None:
                         slog.rec.metadata("link", ep.pump.settings.as_dict())
@@ -230,6 +232,7 @@ class MasterService(ServiceBase):
                     finally:
                         self.servo_stalls = servo.stalls.report()
                         self.rtpath.close()
+                        self.unwatch_peer()
                         self._done.set()
                         pairer.join(timeout=2.0)
                 finally:
@@ -328,12 +331,21 @@ class MasterService(ServiceBase):
         return True
 
     def _repair(self, ep: Endpoint, stop: threading.Event) -> None:
-        """While the run lasts: when the slave falls silent (a stall, a restart: a new
-        incarnation), ask it to pair again, every 100 ms, until it answers."""
+        """While the run lasts: when the slave has been silent for `PAIR_LOSS_NS` (a stall,
+        a restart: a new incarnation), ask it to pair again, every 100 ms, until it answers.
+        Not at every watchdog trip: a handshake drops the messages in flight ("before
+        pairing"), which made a 50 ms blip on a loaded machine a longer silence."""
+        silent_since: int | None = None
         while not (stop.is_set() or self._done.is_set()):
-            if self._slave_tripped():
+            now = time.monotonic_ns()
+            if not self._slave_tripped():
+                silent_since = None
+            elif silent_since is None:
+                silent_since = now
+            elif now - silent_since >= PAIR_LOSS_NS:
                 try:
-                    self._pair(ep, 0.0, self._done)
+                    if self._pair(ep, 0.0, self._done):
+                        silent_since = None
                 except TransportError as e:
                     log.warning("%s", e)
                     time.sleep(1.0)

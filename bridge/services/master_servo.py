@@ -195,7 +195,7 @@ class MasterServo(ServoRole):
                     show(msg.f_e)
             scale = gate.scale(
                 now,
-                None if net.cut_off else net.last_arrival,
+                net.last_heard(),
                 device.forces_enabled,
                 net.cut_off,
             )

@@ -188,6 +188,11 @@ class Servo:
         if self.ch.inbound is not None:
             self.ch.inbound.write(self._count, 0, self._last_arrival, *zeros)
 
+    def peer_gone(self, gone: bool) -> None:
+        """The peer's liveliness token went (True) or came back (False)."""
+        if self.ch.control is not None:
+            self.ch.beat(peer_gone=gone)
+
     def go(self) -> None:
         self.ch.beat(go=True)
         self._drain = threading.Thread(target=self._drain_loop, name="servo-drain", daemon=True)

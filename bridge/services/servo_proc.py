@@ -328,6 +328,9 @@ class NetworkView:
         """What the servo does when the network process is gone (the log line says it)."""
         self.beat = time.monotonic_ns() + SHIFT_NS
         self.parent_gone = False
+        self.peer_gone = False
+        """The peer's liveliness token is gone (the network process says): its arrivals
+        count no more (no render-through for a peer that is dead)."""
         self.stall_end: End | None = None
         """Set once a stall passed the bound: the loop fails safe at once (no render-through)
         and then ends with it."""
@@ -347,6 +350,7 @@ class NetworkView:
         c = self.ch.control.read()
         if c is not None:
             self.beat = c.beat_ns
+            self.peer_gone = c.peer_gone
             if c.stop:
                 return End("stop", "stopped by the network process"), None, 0
         if self.stop["signal"]:
@@ -365,6 +369,11 @@ class NetworkView:
                 if v[1]:
                     return None, self.ch.msg.build(v[3:]), v[1]
         return None, None, 0
+
+    def last_heard(self) -> int | None:
+        """The last accepted arrival, for the watchdog: None when the network process is
+        cut off or the peer is gone (the watchdog then fails safe at once)."""
+        return None if self.cut_off or self.peer_gone else self.last_arrival
 
     @property
     def cut_off(self) -> bool:

@@ -225,11 +225,13 @@ class MessageSlot:
 @dataclasses.dataclass
 class Control:
     """Network -> servo: the network's heartbeat (its monotonic time, every `BEAT_NS`), go
-    (it has paired), stop (the operator's stop)."""
+    (it has paired), stop (the operator's stop), and whether the peer's liveliness token is
+    gone (its process died or its session closed: silence with no render-through)."""
 
     beat_ns: int = 0
     go: bool = False
     stop: bool = False
+    peer_gone: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,6 +295,7 @@ class Channel:
         off += sizes[3]
         self.ring = RowRing(buf, off, self.row.fmt, RING_ROWS, PAYLOAD_MAX)
         self._control = Control()
+        self._beat_lock = threading.Lock()
 
     @property
     def name(self) -> str:
@@ -300,16 +303,23 @@ class Channel:
 
     # network side
     def beat(
-        self, now_ns: int | None = None, go: bool | None = None, stop: bool | None = None
+        self,
+        now_ns: int | None = None,
+        go: bool | None = None,
+        stop: bool | None = None,
+        peer_gone: bool | None = None,
     ) -> None:
-        """The heartbeat (now, or `now_ns`), and go or stop when given."""
+        """The heartbeat (now, or `now_ns`), and go, stop, peer_gone when given."""
         c = self._control
         c.beat_ns = time.monotonic_ns() + SHIFT_NS if now_ns is None else now_ns
         if go is not None:
             c.go = go
         if stop is not None:
             c.stop = stop
-        self.control.write(c)
+        if peer_gone is not None:
+            c.peer_gone = peer_gone
+        with self._beat_lock:  # the drain thread and a liveliness callback both beat
+            self.control.write(c)
 
     def read_extras(self) -> dict[str, Any]:
         if self.extras is None:  # closed

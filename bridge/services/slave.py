@@ -186,7 +186,7 @@ class SlaveService(ServiceBase):
                 )
                 try:
                     ep.subscribe(ep.keys.m2s, self.inbox.on_sample)
-                    self._watch_master(ep)
+                    self.watch_peer(ep, servo)
                     if self.slog is not None:
                         self.slog.rec.metadata("link", ep.pump.settings.as_dict())
                     self.state = "running"
@@ -216,9 +216,7 @@ class SlaveService(ServiceBase):
                         self.rtpath.close()
                     self.pairing.undeclare()
                     self._tele.undeclare()
-                    sub = getattr(self, "_master_token_sub", None)
-                    if sub is not None:
-                        sub.undeclare()
+                    self.unwatch_peer()
                     self.endpoint = None
             self._servo_overlay({})
             if servo.error is not None:
@@ -256,7 +254,7 @@ class SlaveService(ServiceBase):
                 if not self._was_holding:
                     self._silent_since = t
                 if self._silent_since is not None and (
-                    self.master_left or t - self._silent_since >= self.SILENT_LOG_DELAY_NS
+                    self.peer_left or t - self._silent_since >= self.SILENT_LOG_DELAY_NS
                 ):
                     self._log_silent(cfg.watchdog.timeout_ms)
                     self._silent_since = None
@@ -309,26 +307,12 @@ class SlaveService(ServiceBase):
 
     _silent_since: int | None = None
     """When the watchdog tripped, while its line is not logged yet."""
-    master_left = False
-    """The master's liveliness token went away (it stopped or its session closed), set by
-    `_watch_master`'s subscriber; a master that comes back clears it."""
     SILENT_LOG_DELAY_NS = 1_000_000_000
     """The watchdog's "master silent" line waits this long for the master's token to go: a
     master that stopped is logged at INFO, one that is silent but there at WARNING."""
 
-    def _watch_master(self, ep: Endpoint) -> None:
-        def on_token(sample) -> None:
-            self.master_left = str(getattr(sample, "kind", "")).upper().endswith("DELETE")
-
-        try:
-            self._master_token_sub = ep.session.liveliness().declare_subscriber(
-                ep.keys.alive("master"), on_token
-            )
-        except Exception as e:  # without it, a stop is reported as a silence
-            log.debug("cannot watch the master's liveliness token: %s", e)
-
     def _log_silent(self, timeout_ms: float) -> None:
-        if self.master_left:
+        if self.peer_left:
             log.info("master stopped (its liveliness token is gone): holding position")
         else:
             log.warning("master silent for %g ms: holding position", timeout_ms)

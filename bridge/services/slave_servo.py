@@ -150,7 +150,7 @@ class SlaveServo(ServoRole):
             if why is not None:
                 return why
             self.net_stalls = net.stalls.count + (net.stalls.stalled_since is not None)
-            wd.step(now, None if net.cut_off else net.last_arrival)
+            wd.step(now, net.last_heard())
             was_holding = st.holding
             p_s, f, fresh = readings()
             tk = st.tick(

@@ -13,6 +13,12 @@ from typing import Any
 
 STALLS_KEPT = 32
 """The newest stalls kept with their times (the count and the longest cover all of them)."""
+PAIR_LOSS_NS = 500_000_000
+"""A silence of the peer that lasts this long past the watchdog's timeout is a pair loss:
+the master asks the slave to pair again (`MasterService._repair`), the services' final
+lines count it and `ammt demo` fails. A shorter one is a watchdog event only: the master
+renders its model through it (`[watchdog] render_ms`), the slave holds, and a suite on
+both cores of a 2-core machine has them (50-100 ms, several a run)."""
 
 
 @dataclasses.dataclass
@@ -110,10 +116,13 @@ class StallWatch:
 class PeerLosses:
     """The pair's losses as one side's rows show them: `step(t_ns, silent)` each period,
     `silent` the arrival watchdog's verdict (the peer silent longer than its timeout). A
-    loss counts from the first period the peer was heard (before that the pair is still
-    forming) until it is heard again; one still open at the end is `open_s`."""
+    silence counts from the first period the peer was heard (before that the pair is still
+    forming) until it is heard again; one of at least `min_ns` is a loss (`count`,
+    `recent`), a shorter one a `blip`; one still open at the end is `open_s`."""
 
-    def __init__(self) -> None:
+    def __init__(self, min_ns: int = PAIR_LOSS_NS) -> None:
+        self.min_ns = min_ns
+        self.blips = 0
         self.t0_ns: int | None = None
         self.heard = False
         self.since_ns: int | None = None
@@ -135,6 +144,10 @@ class PeerLosses:
         elif self.since_ns is not None:
             assert self.t0_ns is not None
             d = (t_ns - self.since_ns) * 1e-9
+            if t_ns - self.since_ns < self.min_ns:
+                self.blips += 1
+                self.since_ns = None
+                return
             self.count += 1
             self.longest_s = max(self.longest_s, d)
             self.recent.append((round((self.since_ns - self.t0_ns) * 1e-9, 3), round(d, 3)))
@@ -143,11 +156,15 @@ class PeerLosses:
 
     @property
     def open_s(self) -> float:
-        """How long the loss still open at the last period has lasted (0: none)."""
-        return 0.0 if self.since_ns is None else (self.last_ns - self.since_ns) * 1e-9
+        """How long the loss still open at the last period has lasted (0: none, or a
+        silence shorter than a loss)."""
+        if self.since_ns is None or self.last_ns - self.since_ns < self.min_ns:
+            return 0.0
+        return (self.last_ns - self.since_ns) * 1e-9
 
     def report(self) -> dict[str, Any]:
         return {
+            "blips": self.blips,
             "count": self.count,
             "longest_s": round(self.longest_s, 3),
             "recent": [list(r) for r in self.recent],

@@ -305,6 +305,8 @@ def test_a_run_without_losses_that_completed_its_task_has_no_failure():
     assert demo_failures(merge_summaries(ms, ss, "adaptive", 50.0, "press")) == [
         "the task did not complete"
     ]
+    ms["servo"] = {"end": "duration reached"}  # cut short by --duration, as asked
+    assert demo_failures(merge_summaries(ms, ss, "adaptive", 50.0, "press")) == []
 
 
 @pytest.mark.slow

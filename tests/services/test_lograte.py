@@ -289,3 +289,14 @@ def test_a_service_stderr_under_a_flood_shows_the_count(tmp_path):
     assert back and len(back) + sum(info_counts) == 100, err
     # nothing else, and few lines
     assert len(err) == written + len(counts) + 1 + len(back) + len(info_counts) < 20, err
+
+
+def test_a_line_its_caller_logs_once_per_kind_always_passes(setup):
+    """The inbox logs its first reject of each kind once (one template, the kind its
+    argument): each kind's line is written, none is counted as a repeat of another."""
+    lg, h, clock, f = setup
+    for kind in ("shape", "range", "type"):
+        lg.warning("s2m: rejected a message (%s)", kind, extra={lograte.ONCE_ATTR: True})
+    lg.warning("s2m: rejected a message (%s)", "nonfinite")  # without it: a repeat
+    lg.warning("s2m: rejected a message (%s)", "size")
+    assert [x.split("(")[1] for x in h.lines] == ["shape)", "range)", "type)", "nonfinite)"]

@@ -198,8 +198,9 @@ def test_watchdog_kill_slave_mid_contact_then_restart(pair_factory):
     t_kill = time.monotonic_ns()
     os.kill(pair.slave.pid, signal.SIGKILL)
     pair.slave.wait()
-    # the master renders its model through the silence first (`[watchdog] render_ms`: it
-    # does not know a silent slave from a dead one), then ramps
+    # a dead slave's liveliness token goes with its session: the master does not render its
+    # model through this silence (`[watchdog] render_ms` is for a slave that is there but
+    # silent), it ramps at once
     render_s = WatchdogConfig().render_ms * 1e-3
     st = pair.wait_master_state(
         lambda s: s["watchdog"]["tripped"] and s["f_m"] == 0.0,
@@ -230,9 +231,9 @@ def test_watchdog_kill_slave_mid_contact_then_restart(pair_factory):
     # comes at the first tick after the ramp time, however late the loop runs
     gap = np.max(np.diff(t[i_trip : i_zero + 1]), initial=0.0)
     assert t[i_zero] - t[i_trip] <= ramp_ns + gap + 1e6
-    # the ramp follows the kill by the 50 ms timeout and the render-through (on an idle
-    # machine; the second here only says "promptly", the machine may be loaded), not before
-    assert render_s * 1e9 <= t[i_trip] - t_kill <= render_s * 1e9 + 1e9
+    # the ramp follows the kill by the token's going (or the 50 ms timeout), long before a
+    # render-through would have ended (an order: a loaded machine only makes it later)
+    assert 0 < t[i_trip] - t_kill < render_s * 1e9
     # force decays monotonically during the ramp (no jump up)
     ramp = series["f_m"][i_trip : i_zero + 1]
     assert np.all(np.diff(ramp) <= 1e-9)

@@ -39,7 +39,7 @@ def test_a_short_soak_prints_every_process_growth_and_a_verdict(tmp_path):
     out = r.stdout
     for name in ("master", "master-servo", "slave", "slave-servo"):
         assert re.search(
-            rf"^  {name} +RSS +[\d.]+ -> +[\d.]+ MB, growth [+-][\d.]+ MB/min$", out, re.M
+            rf"^  {name} +RSS +[\d.]+ -> +[\d.]+ MB, growth +[+-][\d.]+ MB/min$", out, re.M
         ), out + r.stderr
     m = re.search(r"^verdict: (PASS|FAIL) \(largest growth [+-][\d.]+ MB/min", out, re.M)
     assert m, out
