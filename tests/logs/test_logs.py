@@ -274,7 +274,12 @@ def test_replay_reproduces_recorded_timing_and_rate(sim_log, tmp_path):
                 "1.0",
             )
             assert p.returncode == 0, p.stderr
-            time.sleep(0.2)
+            # the last messages may still be on their way (a loaded machine runs this
+            # process's callbacks late): until none has come for 0.5 s, 10 s at most
+            t_end, n = time.monotonic() + 10.0, -1
+            while n != len(got) and time.monotonic() < t_end:
+                n = len(got)
+                time.sleep(0.5)
             sub.undeclare()
         finally:
             s.close()
