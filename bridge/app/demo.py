@@ -702,6 +702,7 @@ def _accounting(name: str, sender: dict, inbox: dict) -> dict[str, int | None]:
         f"{name}_after_last_received": (
             sent_seq - newest if newest is not None and sent_seq is not None else None
         ),
+        f"{name}_unsent_stale": sender.get("unsent_stale", 0),
     }
 
 

@@ -27,6 +27,7 @@ from bridge.services.rtpath import start_message_path
 from bridge.services.servo import STATE_NAMES, LoopView, Servo, ServoError
 from bridge.services.slave_servo import SlaveServoStatus, slave_layout
 from bridge.services.spool import RowSpool
+from bridge.services.stall import PAIR_LOSS_NS
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry
 from bridge.wire.units import F_TARGET
 from devices.interfaces import ForceSensor, Robot
@@ -126,11 +127,15 @@ class SlaveService(ServiceBase):
             out["limits"] = rep.pop("limits")
         out["servo"] = rep
 
-    def _master_tripped(self) -> bool:
-        if self.servo is not None:
-            v = self.servo.status()
-            return bool(v.tripped) if v is not None else False
-        return self.wd.tripped
+    def _master_holds_the_pair(self) -> bool:
+        """Whether the paired master still holds the pair against another's request: heard
+        since the pair formed, its liveliness token there, and not silent for a pair loss
+        (`PAIR_LOSS_NS`). A watchdog trip alone is not enough: on a loaded machine a 50 ms
+        silence of the real master let a second master pair (test_faults)."""
+        pl = self.losses
+        if not pl.heard or self.peer_left:
+            return False
+        return pl.since_ns is None or pl.last_ns - pl.since_ns < PAIR_LOSS_NS
 
     def _next_seq(self) -> int:
         if self.servo is not None:
@@ -178,7 +183,7 @@ class SlaveService(ServiceBase):
                     self.boot,
                     cfg.control.scheme.value,
                     self.params_digest,
-                    peer_alive=lambda: not self._master_tripped(),
+                    peer_alive=self._master_holds_the_pair,
                     on_paired=self._on_paired,
                     next_seq=self._next_seq,
                     auth_request=self.auth("pair-request"),

@@ -68,7 +68,8 @@ def test_demo_end_to_end_two_processes(tmp_path):
     for d, sender in (("m2s", ms_), ("s2m", ss_)):
         parts = [s[f"{d}_{k}"] for k in ("before_first_received", "received", "missing")]
         total = sum(parts) + s[f"{d}_after_last_received"]
-        sent = s[f"{d}_sent"]
+        # numbered: the sent, and those a stalled sender found too old to send
+        sent = s[f"{d}_sent"] + s[f"{d}_unsent_stale"]
         assert sent <= total <= sent + sender.get("ring_dropped", 0), (d, parts, s)
     assert s["s2m_before_first_received"] > 0  # the slave sends while it waits to pair
     series = read_csv(tmp_path / "master" / "series.csv")
