@@ -228,7 +228,7 @@ class MasterService(ServiceBase):
                     servo.go()
                     self.rtpath.apply()  # and the drain thread go() started
                     try:
-                        servo.wait(stop, idle=view.sample_steal)
+                        servo.wait(stop, idle=view.idle)
                     finally:
                         self.servo_stalls = servo.stalls.report()
                         self.rtpath.close()

@@ -50,6 +50,7 @@ from bridge.services.servo_proc import (
     FAILED,
     FINISHED,
     READY,
+    RUNNING,
     STARTING,
     STATE_NAMES,
     ServoSpec,
@@ -246,19 +247,33 @@ class Servo:
         """Until the servo ends (its own end: duration, task done, a stall of the network
         process past the bound) or `stop` is set (then it is told to stop). Rows are all
         handled on return. `idle`, when given, is called every 50 ms meanwhile (on this
-        thread, off the rows' and the messages' paths: `LoopView.sample_steal`).
+        thread, off the rows' and the messages' paths: `LoopView.idle`).
 
-        A servo whose ticks stop advancing is stalled (`stalls`): the peer sees silence
-        and holds; past `[watchdog] stall_limit_s` the servo is stopped and `error` says
-        why."""
-        ticks, progress = -1, time.monotonic_ns()
+        A running servo whose ticks stop advancing is stalled (`stalls`): the peer sees
+        silence and holds; past `[watchdog] stall_limit_s` the servo is stopped and `error`
+        says why. Before its first tick (its real-time set-up after go took 0.28-0.83 s on
+        a loaded machine) and after its last (making the device safe) there are no ticks
+        to wait for: that is not a stall, but a servo that has not started within the same
+        bound is stopped too."""
+        t_wait = time.monotonic_ns()
+        ticks, progress = -1, t_wait
         while not self._ended.wait(0.05):
             if stop.is_set():
                 self.stop()
                 break
             now = time.monotonic_ns()
             v = self.status()
-            if v is not None and v.ticks != ticks:
+            if v is not None and v.state != RUNNING:
+                if v.state == READY and now - t_wait > self.stalls.limit_ns:
+                    self.error = (
+                        f"the servo process has not started its loop {(now - t_wait) * 1e-9:.0f}"
+                        " s after go"
+                    )
+                    log.error("%s: stopping it", self.error)
+                    self.stop(timeout_s=1.0)
+                    break
+                progress = now
+            elif v is not None and v.ticks != ticks:
                 ticks, progress = v.ticks, now
             if self.stalls.step(now, progress):
                 self.error = self.stalls.describe(now)
@@ -309,31 +324,54 @@ class LoopView:
         self.t_last_ns: int | None = None
         self._t_end: int | None = None
         self._lock = threading.Lock()
+        self._pending: tuple[list[int], list[int], list[int]] = ([], [], [])
         self.steal = StealMeter()
         """The hypervisor's steal time (`bridge.services.steal`), sampled by
-        `sample_steal` while the servo runs: the summary says how much of it fell in the
+        `idle` while the servo runs: the summary says how much of it fell in the
         run and in its worst second. The first sample is taken now, before the loop's
         first tick, so that its first second is bracketed."""
         self.steal.sample(time.monotonic_ns() + SHIFT_NS)
 
     def add(self, t_ns: list[int], lateness_ns: list[int], overruns: list[int]) -> None:
+        """The rows' timing (on the drain thread, on the message path): kept in lists and
+        folded into the statistics by `idle` on the main thread, or here once
+        `PENDING_MAX` rows wait. Measured in a demo: the statistics of one or two rows
+        per call were 45% of the drain thread's CPU time, at its real-time priority."""
         with self._lock:
             if self.t0_ns is None and t_ns:
                 self.t0_ns = t_ns[0]
-            ring = self.lateness_ns
-            for v in lateness_ns[-ring.size :]:
-                ring.append(v)
             self.ticks += len(t_ns)
             if t_ns:
                 self.t_last_ns = t_ns[-1]
             if overruns:
                 self.overruns = overruns[-1]
-            self.run_stats.add(t_ns, lateness_ns, overruns)
+            p = self._pending
+            p[0].extend(t_ns)
+            p[1].extend(lateness_ns)
+            p[2].extend(overruns)
+            if len(p[0]) >= self.PENDING_MAX:
+                self._fold()
 
-    def sample_steal(self) -> None:
-        """Read the steal time if `SAMPLE_EVERY_NS` passed since the last reading (the
-        network process's main thread calls this while it waits for the servo: a slow
-        /proc/stat, milliseconds on a host with many CPUs, delays no message)."""
+    PENDING_MAX = 2000
+    """Rows the drain thread keeps before it folds them itself (the main thread, which
+    folds them every 50 ms, is starved)."""
+
+    def _fold(self) -> None:
+        """The pending rows into the lateness ring and the run's statistics (lock held)."""
+        t_ns, lateness_ns, overruns = self._pending
+        if not t_ns:
+            return
+        self._pending = ([], [], [])
+        self.lateness_ns.extend(lateness_ns[-self.lateness_ns.size :])
+        self.run_stats.add(t_ns, lateness_ns, overruns)
+
+    def idle(self) -> None:
+        """The network process's main thread, every 50 ms while it waits for the servo:
+        the pending rows folded (`add`), the steal time read if `SAMPLE_EVERY_NS` passed
+        since the last reading (a slow /proc/stat, milliseconds on a host with many CPUs,
+        delays no message)."""
+        with self._lock:
+            self._fold()
         self.steal.sample(time.monotonic_ns() + SHIFT_NS)  # no lock: a row's add never waits
 
     def stats(self, window: int | None = 5000) -> dict[str, Any]:
@@ -342,6 +380,7 @@ class LoopView:
         from bridge.services.loop import _lateness, exact_run
 
         with self._lock:
+            self._fold()
             lat = self.lateness_ns.last(window or None).astype(float) / 1e3
             now = self._t_end or time.monotonic_ns() + SHIFT_NS
             elapsed = (now - self.t0_ns) * 1e-9 if self.t0_ns else 0.0
@@ -386,6 +425,8 @@ class LoopView:
     def end(self) -> None:
         """After the run: the rate is over the ticks' span (one period after the last),
         not up to when the summary is written."""
+        with self._lock:
+            self._fold()
         if self.t_last_ns is not None:
             self._t_end = self.t_last_ns + self.period_ns
         self.steal.sample(time.monotonic_ns() + SHIFT_NS, force=True)

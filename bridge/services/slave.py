@@ -210,7 +210,7 @@ class SlaveService(ServiceBase):
                         ep.pump.settings.as_dict(),
                     )
                     try:
-                        servo.wait(stop, idle=view.sample_steal)
+                        servo.wait(stop, idle=view.idle)
                     finally:
                         self.servo_stalls = servo.stalls.report()
                     if self._silent_since is not None:  # its line not logged yet

@@ -27,6 +27,15 @@ class IntRing:
         self._a[self._n % self.size] = v
         self._n += 1
 
+    def extend(self, values: npt.ArrayLike) -> None:
+        """`append` of each of `values` in order, in one numpy assignment."""
+        v = np.asarray(values, dtype=np.int64)[-self.size :]
+        if len(v) == 0:
+            return
+        idx = (self._n + np.arange(len(v))) % self.size
+        self._a[idx] = v
+        self._n += len(v)
+
     def clear(self) -> None:
         self._n = 0
 
