@@ -252,7 +252,20 @@ def wait_for(pred, timeout_s: float, message) -> None:
         try:
             if pred():
                 return
-        except (OSError, ValueError):
-            pass
+        except (OSError, ValueError, TypeError, KeyError):
+            pass  # a status query unanswered (None) on a loaded machine: asked again
         time.sleep(0.05)
     raise AssertionError(message())
+
+
+def matched_publisher(session: zenoh.Session, key: str, timeout_s: float = 30.0):
+    """A publisher on `key` once a subscriber has been seen for it: a put before the
+    subscriber's declaration has reached this session goes nowhere (a fixed pause was
+    not enough on a loaded machine: a test's 1000 puts all lost)."""
+    pub = session.declare_publisher(key)
+    wait_for(
+        lambda: pub.matching_status.matching,
+        timeout_s,
+        lambda: f"no subscriber for {key} seen in {timeout_s} s",
+    )
+    return pub

@@ -57,7 +57,10 @@ def test_demo_logs_hold_every_message_sent_and_received(tmp_path):
     assert count(s_log, "/s2m/state", "tx") == ss["sent"]
     assert count(s_log, "/m2s/state", "rx") == ss["m2s"]["received"]
     assert count(s_log, "/s2m/telemetry", "tx") == ss["telemetry_sent"]
-    assert ms["sent"] > 5000 and ss["m2s"]["received"] > 5000
+    # counts of a real run, not of a few messages: 8 s at 1 kHz is 8000, of which a loaded
+    # machine lost over a third once (5582 sent, 4903 received, with the hypervisor taking
+    # 40% of the CPU time); what must hold is the equality above
+    assert ms["sent"] > 2000 and ss["m2s"]["received"] > 2000
     # log_time / publish_time / sequence as documented
     with open(s_log, "rb") as fh:
         for _, _ch, m in make_reader(fh).iter_messages(topics=["/m2s/state"]):

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from pairs import Pair
+from pairs import Pair, matched_publisher, wait_for
 
 from bridge.logs.reader import read_log
 from bridge.wire.auth import Authenticator, generate_key
@@ -34,6 +34,10 @@ def slave_f_e(pair: Pair) -> np.ndarray:
     names = path.read_text().splitlines()[0].split(",")
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     return data[:, names.index("f_e")]
+
+
+def slave_rejects(pair: Pair) -> dict:
+    return pair.status("slave")["m2s"]["rejected"]
 
 
 def run_to_end(pair: Pair) -> dict:
@@ -57,15 +61,14 @@ def test_one_forged_packet_with_a_huge_sequence_number_does_not_hijack(pair_fact
     pair.start_master()
     st = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
     session = pair.open_session()
-    pub = session.declare_publisher(f"ammt/{pair.pair}/m2s/state")
-    time.sleep(0.3)
+    pub = matched_publisher(session, f"ammt/{pair.pair}/m2s/state")
     pub.put(forged_m2s(st["boot"], 2**63 - 1, 30.0))
-    time.sleep(1.0)
+    wait_for(lambda: slave_rejects(pair).get("seq-jump"), 30, lambda: slave_rejects(pair))
     slave = pair.status("slave")
     assert slave["m2s"]["rejected"].get("seq-jump") == 1
     received = slave["m2s"]["received"]
-    time.sleep(0.5)
-    assert pair.status("slave")["m2s"]["received"] > received + 100  # the real master goes on
+    # the real master goes on
+    wait_for(lambda: pair.status("slave")["m2s"]["received"] > received + 100, 30, lambda: "")
     pub.undeclare()
     m = run_to_end(pair)
     assert m["stable"] and m["task_completed"]
@@ -84,8 +87,8 @@ def test_forged_incarnations_and_replays_are_never_accepted(pair_factory):
     sub = session.declare_subscriber(
         f"ammt/{pair.pair}/m2s/state", lambda s: seen.append(s.payload.to_bytes())
     )
-    pub = session.declare_publisher(f"ammt/{pair.pair}/m2s/state")
-    time.sleep(0.5)
+    pub = matched_publisher(session, f"ammt/{pair.pair}/m2s/state")
+    wait_for(lambda: len(seen) >= 500, 30, lambda: f"{len(seen)} m2s messages seen")
     sub.undeclare()
     n = 0
     for i in range(2000):  # 1 s at 2 kHz: another incarnation
@@ -95,8 +98,8 @@ def test_forged_incarnations_and_replays_are_never_accepted(pair_factory):
     for data in seen[:500]:  # replays of what the master really sent
         pub.put(data)
     pub.undeclare()
-    time.sleep(0.5)
-    rej = pair.status("slave")["m2s"]["rejected"]
+    wait_for(lambda: slave_rejects(pair).get("foreign", 0) >= n, 30, lambda: slave_rejects(pair))
+    rej = slave_rejects(pair)
     assert rej.get("foreign", 0) == n
     assert rej.get("stale", 0) + rej.get("old", 0) == min(500, len(seen))
     m = run_to_end(pair)
@@ -141,7 +144,7 @@ def test_replays_after_the_slave_is_killed_do_not_keep_the_master_rendering(pair
     sub.undeclare()
     os.kill(pair.slave.pid, signal.SIGKILL)
     pair.slave.wait()
-    pub = session.declare_publisher(f"ammt/{pair.pair}/s2m/state")
+    pub = matched_publisher(session, f"ammt/{pair.pair}/s2m/state")
     t_end = time.monotonic() + 2.0
     i = 0
     while time.monotonic() < t_end:  # replay at the slave's rate
@@ -169,8 +172,7 @@ def test_with_a_pair_key_unauthenticated_messages_never_arrive(pair_factory, tmp
     st = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
     assert st["pairing"]["authenticated"]
     session = pair.open_session()
-    pub = session.declare_publisher(f"ammt/{pair.pair}/m2s/state")
-    time.sleep(0.3)
+    pub = matched_publisher(session, f"ammt/{pair.pair}/m2s/state")
     seq = 10**6
     wrong = Authenticator(bytes.fromhex(other.read_text().strip()), pair.pair, "m2s")
     right_dir_wrong_key = [wrong.sign(forged_m2s(st["boot"], seq + i, 30.0)) for i in range(50)]
@@ -178,8 +180,8 @@ def test_with_a_pair_key_unauthenticated_messages_never_arrive(pair_factory, tmp
     for data in right_dir_wrong_key + unsigned:
         pub.put(data)
     pub.undeclare()
-    time.sleep(0.5)
-    rej = pair.status("slave")["m2s"]["rejected"]
+    wait_for(lambda: slave_rejects(pair).get("mac", 0) >= 100, 30, lambda: slave_rejects(pair))
+    rej = slave_rejects(pair)
     assert rej.get("mac", 0) == 100, rej
     m = run_to_end(pair)
     assert m["stable"] and m["task_completed"]
@@ -219,14 +221,18 @@ def test_forged_commands_to_a_slave_with_no_master_are_ignored(pair_factory):
     pair = pair_factory(delay_ms=0.0)
     pair.start_slave()
     session = pair.open_session()
-    pub = session.declare_publisher(f"ammt/{pair.pair}/m2s/state")
-    time.sleep(0.3)
+    pub = matched_publisher(session, f"ammt/{pair.pair}/m2s/state")
     before = pair.status("slave")
     for i in range(1000):
         pub.put(forged_m2s(12345, i + 1, 61.0, x=0.08))
         time.sleep(0.001)
     pub.undeclare()
-    time.sleep(0.3)
+
+    def taken_apart() -> int:
+        m2s = pair.status("slave")["m2s"]
+        return m2s["dropped_around_pairing"] + m2s["rejected_total"]
+
+    wait_for(lambda: taken_apart() >= 1000, 30, lambda: pair.status("slave")["m2s"])
     st = pair.status("slave")
     assert st["m2s"]["received"] == 0
     assert st["m2s"]["dropped_around_pairing"] + st["m2s"]["rejected_total"] >= 1000
@@ -286,8 +292,7 @@ def test_a_second_slave_is_refused_and_a_replayed_slave_log_is_ignored(pair_fact
         m.data for m in msgs if m.topic == "/s2m/state" and m.metadata.get("direction") == "tx"
     ][:1000]
     assert len(recorded) > 500
-    pub = pair.open_session().declare_publisher(f"ammt/{pair.pair}/s2m/state")
-    time.sleep(0.3)
+    pub = matched_publisher(pair.open_session(), f"ammt/{pair.pair}/s2m/state")
     for data in recorded:
         pub.put(data)
         time.sleep(0.001)

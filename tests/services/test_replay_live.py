@@ -10,6 +10,8 @@ import sys
 import pytest
 from pairs import Pair, wait_for
 
+from bridge.logs.reader import read_log
+
 pytestmark = pytest.mark.slow
 
 
@@ -38,8 +40,17 @@ def slave_log(tmp_path_factory):
     return tmp / "slave1.mcap"
 
 
+def replayed_span_s(path) -> float:
+    """How long `ammt replay --as-slave` of `path` takes: its slave's sent messages."""
+    t = [m.log_time for m in read_log(path)[0] if m.topic.startswith("/s2m/")]
+    return (max(t) - min(t)) * 1e-9
+
+
 def test_replay_as_slave_pairs_with_a_live_master(slave_log, tmp_path, pair_factory):
-    p: Pair = pair_factory(scheme="adaptive", delay_ms=0.0, duration_s=5.0)
+    # the master runs through the whole replay: on a loaded machine the recorded slave
+    # waited seconds for its master, and its contact (the model updates) came late in it
+    span_s = replayed_span_s(slave_log)
+    p: Pair = pair_factory(scheme="adaptive", delay_ms=0.0, duration_s=span_s + 2.0)
     log = tmp_path / "replay.log"
     with open(log, "w") as fh:
         r = replay_proc(
@@ -108,7 +119,10 @@ def test_replay_as_slave_with_the_pair_key_pairs_with_a_keyed_master(
     replayed s2m message passes its MAC check."""
     key = _key(tmp_path / "pair.key")
     p: Pair = pair_factory(
-        scheme="adaptive", delay_ms=0.0, duration_s=5.0, extra_master=["--key", key]
+        scheme="adaptive",
+        delay_ms=0.0,
+        duration_s=replayed_span_s(slave_log) + 2.0,
+        extra_master=["--key", key],
     )
     log = tmp_path / "replay.log"
     with open(log, "w") as fh:

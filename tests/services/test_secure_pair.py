@@ -147,32 +147,48 @@ def test_only_the_master_certificate_reaches_the_slave(tmp_path):
             fh.close()
 
 
-def demo(tmp_path, name: str, *flags: str) -> dict:
-    out = tmp_path / name
-    p = subprocess.run(
-        [sys.executable, "-m", "bridge.cli", "demo", "--json", "--out", str(out), *flags],
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert p.returncode == 0, p.stderr[-2000:]
-    return json.loads(p.stdout)
+def demos(tmp_path, runs: dict[str, tuple[str, ...]]) -> dict[str, dict]:
+    """`ammt demo --json` once per entry (name -> its flags), all at the same time: they
+    see the same machine, so their delays can be compared."""
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, "-m", "bridge.cli", "demo", "--json", "--out", str(tmp_path / name)]
+            + list(flags),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name, flags in runs.items()
+    }
+    out = {}
+    for name, p in procs.items():
+        stdout, stderr = p.communicate(timeout=240)
+        assert p.returncode == 0, stderr[-2000:]
+        out[name] = json.loads(stdout)
+    return out
+
+
+TIMING_KINDS = {"unpaired", "before-pairing", "overtaken", "stale", "old"}
+"""Rejects a loaded machine causes (a message late or reordered), not the link's security."""
 
 
 def test_the_secure_demo_is_stable_with_the_plain_demo_s_delays(tmp_path):
-    plain = demo(tmp_path, "plain")
-    secure = demo(tmp_path, "secure", "--secure")
+    runs = demos(tmp_path, {"plain": (), "secure": ("--secure",)})
+    plain, secure = runs["plain"], runs["secure"]
     assert (tmp_path / "secure" / "certs" / "ca.pem").exists()
     assert secure["stable"] and secure["max_force_jump_N"] < 1e-9
-    assert secure["rejected"] == 0
+    for role, way in (("master", "s2m"), ("slave", "m2s")):
+        summary = json.loads((tmp_path / "secure" / role / "summary.json").read_text())
+        kinds = set(summary[way]["rejected"])
+        assert kinds <= TIMING_KINDS, summary[way]["rejected"]
     for k in ("delay_m2s_ms_p50", "delay_s2m_ms_p50"):
-        # both at the shim's 50 ms, at most 1 ms early and 5 ms late, as the other
-        # two-process tests allow: TLS and the MAC cost microseconds (benchmarks/latency.py),
-        # while two demos run one after the other on a loaded machine differ by milliseconds
-        # (CI: plain 55.6 ms and secure 52.0 ms; plain 51.5 ms and secure 52.9 ms), so a
-        # tighter comparison of the two runs measured the load, not the security
-        for run in (plain, secure):
-            assert 49.0 < run[k] < 55.0, (k, secure[k], plain[k])
+        # never before the shim's 50 ms; TLS and the MAC cost microseconds
+        # (benchmarks/latency.py), so the secure run's delay is the plain one's, measured
+        # at the same time on the same machine (one after the other on a loaded machine
+        # they differed by milliseconds either way: CI plain 55.6 / secure 52.0 ms, plain
+        # 51.7 / secure 56.4 ms)
+        assert plain[k] > 49.0 and secure[k] > 49.0, (k, secure[k], plain[k])
+        assert secure[k] < plain[k] + 2.0, (k, secure[k], plain[k])
     print(
         "plain m2s/s2m p50 {:.2f}/{:.2f} ms, secure {:.2f}/{:.2f} ms".format(
             plain["delay_m2s_ms_p50"],

@@ -12,6 +12,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from pairs import matched_publisher, wait_for
 
 from bridge.net.pairing import QUIET_KINDS
 from bridge.services.config import WatchdogConfig
@@ -159,8 +160,7 @@ def test_malformed_input_is_rejected_counted_and_harmless(pair_factory):
     s2m_bad = BAD_PAYLOADS + _bad_s2m()
     m2s_bad = BAD_PAYLOADS + _bad_m2s()
     keys = {"m2s": f"ammt/{pair.pair}/m2s/state", "s2m": f"ammt/{pair.pair}/s2m/state"}
-    pubs = {k: session.declare_publisher(v) for k, v in keys.items()}
-    time.sleep(0.5)  # let the declarations reach both services
+    pubs = {k: matched_publisher(session, v) for k, v in keys.items()}
     for _ in range(5):  # repeat during the press
         for b in s2m_bad:
             pubs["s2m"].put(b)
@@ -169,7 +169,14 @@ def test_malformed_input_is_rejected_counted_and_harmless(pair_factory):
         time.sleep(0.3)
     for p in pubs.values():
         p.undeclare()
-    time.sleep(0.5)
+    wait_for(
+        lambda: (
+            pair.status("master")["s2m"]["rejected_total"] >= 5 * len(s2m_bad)
+            and pair.status("slave")["m2s"]["rejected_total"] >= 5 * len(m2s_bad)
+        ),
+        30,
+        lambda: (pair.status("master"), pair.status("slave")),
+    )
     master = pair.status("master")
     slave = pair.status("slave")
     # the haptic loop runs in its servo process; both loops report the run and the worst
