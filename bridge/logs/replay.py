@@ -72,10 +72,13 @@ def republish(
     on_put=None,
     transform: Callable[[LogMessage], bytes] | None = None,
     progress: Callable[[int], None] | None = None,
+    lossless: bool = True,
 ) -> int:
     """Put each message on Zenoh at its recorded time / rate. Returns messages sent.
     `transform(m)` gives the payload to put instead of `m.data` (`AsSlave.restamp`);
-    `progress(1)` is called after each message."""
+    `progress(1)` is called after each message. `lossless`: congestion control BLOCK (a
+    replay for tools: on a loaded machine 56% of a replay's messages were dropped with
+    DROP); a stand-in for a live service passes False and drops as the service does."""
     from bridge.net.transport import control_publisher
 
     if rate <= 0:
@@ -83,7 +86,8 @@ def republish(
     pubs = {}
     for m in msgs:
         if m.topic not in pubs:
-            pubs[m.topic] = control_publisher(session, f"ammt/{pair}/{KEY_SUFFIX[m.topic]}")
+            key = f"ammt/{pair}/{KEY_SUFFIX[m.topic]}"
+            pubs[m.topic] = control_publisher(session, key, lossless=lossless)
     sent = 0
     try:
         while True:

@@ -244,13 +244,17 @@ def query_json(
     return out
 
 
-def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+def control_publisher(session: zenoh.Session, key: str, lossless: bool = False) -> zenoh.Publisher:
+    """A publisher of control traffic: DROP under congestion, or BLOCK when `lossless` (a
+    replay for tools: what was recorded arrives, late rather than not at all)."""
     return session.declare_publisher(
         key,
         encoding=zenoh.Encoding(ENCODING),
         express=True,
         priority=zenoh.Priority.REAL_TIME,
-        congestion_control=zenoh.CongestionControl.DROP,
+        congestion_control=zenoh.CongestionControl.BLOCK
+        if lossless
+        else zenoh.CongestionControl.DROP,
     )
 
 

@@ -36,7 +36,8 @@ def test_demo_end_to_end_two_processes(tmp_path):
         text=True,
         timeout=120,
     )
-    assert p.returncode == 0, p.stderr + (tmp_path / "master.log").read_text()[-3000:]
+    log = tmp_path / "master.log"
+    assert p.returncode == 0, p.stderr + (log.read_text()[-3000:] if log.exists() else "")
     s = json.loads(p.stdout)
     for key in (
         "stable",

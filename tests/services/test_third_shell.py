@@ -147,13 +147,17 @@ def test_record_both_directions_and_replay_from_a_third_shell(pair_factory, tmp_
     sub = session.declare_subscriber(f"ammt/{other}/*/state", on)
     p = ammt(tmp_path, "replay", str(bus), "--pair", other, "--connect", pair.endpoint,
              "--warmup", "1.0")  # fmt: skip
-    time.sleep(0.3)
+    # the last messages may still be on their way: until none has come for 0.5 s
+    t_end, n = time.monotonic() + 10.0, -1
+    while n != len(got["m2s"]) + len(got["s2m"]) and time.monotonic() < t_end:
+        n = len(got["m2s"]) + len(got["s2m"])
+        time.sleep(0.5)
     sub.undeclare()
     assert p.returncode == 0, p.stderr
     for d in ("m2s", "s2m"):
         sent = [wire[d].from_wire(m.data).seq for m in recorded[f"/{d}/state"]]
-        # all of them on an idle machine; control traffic is congestion control DROP, and
-        # with both cores saturated 74 % came through, so the bound is loose; in order
-        assert len(got[d]) >= 0.5 * len(sent), (d, len(got[d]), len(sent))
+        # a replay blocks rather than drops (with DROP, 44-74% came through on a loaded
+        # machine); the first ones may go before the route to this subscriber is known
+        assert len(got[d]) >= 0.9 * len(sent), (d, len(got[d]), len(sent))
         assert got[d] == sorted(got[d]) and set(got[d]) <= set(sent), d
     assert pair.stop("slave") == 0

@@ -313,6 +313,7 @@ def _republish(args, session, sel, pair: str, stand_in, stop) -> int:
             stop=stop,
             transform=transform,
             progress=bar.update,
+            lossless=stand_in is None,
         )
     print(f"replayed {n} messages", file=sys.stderr)
     return 0
