@@ -26,7 +26,9 @@ from pathlib import Path
 import zenoh
 
 from bridge.app.demo import free_port
-from bridge.net.transport import TransportConfig, open_session
+from bridge.net.transport import TransportConfig, open_session, parse_link_query, query_control
+from bridge.wire.auth import load_key
+from bridge.wire.control import ControlAuth
 
 
 class Pair:
@@ -40,7 +42,10 @@ class Pair:
         extra_slave: list[str] | None = None,
         topology: str = "peer",
         master_listens: bool = True,
+        key: Path | None = None,
     ) -> None:
+        """`key`: the pair key file both services get (`--key`); the test's status and link
+        queries are then sealed with it, as `ammt status --key` does."""
         assert topology in TOPOLOGIES, topology
         self.topology = topology
         self.master_listens = master_listens and topology == "peer"
@@ -57,6 +62,12 @@ class Pair:
             self.master_endpoint = f"tcp/127.0.0.1:{port}"
         self.scheme, self.delay_ms, self.duration_s = scheme, delay_ms, duration_s
         self.extra_master, self.extra_slave = extra_master or [], extra_slave or []
+        self.key = key
+        self.control = None
+        if key is not None:
+            self.control = ControlAuth(load_key(key), self.pair)
+            self.extra_master = ["--key", str(key), *self.extra_master]
+            self.extra_slave = ["--key", str(key), *self.extra_slave]
         self.master: subprocess.Popen | None = None
         self.slave: subprocess.Popen | None = None
         self.session: zenoh.Session | None = None
@@ -152,11 +163,20 @@ class Pair:
             self.session = open_session(tc)
         return self.session
 
-    def query(self, key: str, timeout: float = 2.0) -> dict | None:
-        for r in self.open_session().get(key, timeout=timeout):
-            if r.ok is not None:
-                return json.loads(r.ok.payload.to_bytes())
-            return {"error": json.loads(r.err.payload.to_bytes())}
+    def query(self, selector: str, timeout: float = 2.0) -> dict | None:
+        """The first answer to a status or link query (an error reply as {"error": ...}),
+        None when nobody answered. On a keyed pair a link query's parameters go sealed in
+        its body, as `ammt link --key` sends them."""
+        key, _, params = selector.partition("?")
+        purpose = key.rsplit("/", 1)[-1]
+        body = b""
+        if self.control is not None and params:
+            body = json.dumps(parse_link_query(params, None)).encode()
+            selector = key
+        for _, ok, value in query_control(
+            self.open_session(), selector, purpose, self.control, body, timeout=timeout
+        ):
+            return value if ok else {"error": value}
         return None
 
     def status(self, role: str) -> dict | None:

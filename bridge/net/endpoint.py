@@ -19,6 +19,7 @@ from bridge.net.transport import (
     open_session,
     query_json,
 )
+from bridge.wire.control import ControlAuth
 from bridge.wire.link import LinkSettings
 
 log = logging.getLogger("ammt.endpoint")
@@ -44,6 +45,7 @@ class Endpoint:
         status,
         seed: int | None = None,
         configure: ConfigHook | None = None,
+        control: ControlAuth | None = None,
     ) -> None:
         self.role = role
         self.keys = Keys(tc.pair)
@@ -62,7 +64,9 @@ class Endpoint:
         try:
             self.publisher = control_publisher(self.session, out_key)
             self.pump = ShimPump(self.publisher.put, link, seed=seed, name=f"{role}-link")
-            self.roles = RoleEndpoints(self.session, self.keys, role, status, self.pump)
+            self.roles = RoleEndpoints(
+                self.session, self.keys, role, status, self.pump, control=control
+            )
             self.roles.declare(token=False)
         except zenoh.ZError as e:
             self.session.close()

@@ -28,10 +28,13 @@ empty by default: Zenoh's peer default is tcp/[::]:0, every interface).
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import re
 import threading
+import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -40,8 +43,9 @@ import zenoh
 
 from bridge.net.security import SecurityConfig, apply_security, check_identity
 from bridge.wire.clock import Clock, WallClock
+from bridge.wire.control import REFUSAL, ControlAuth
 from bridge.wire.link import ALLOWED, LinkSettings, LinkShim, show_value
-from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster
+from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster, WireError
 from bridge.wire.ring import IntRing
 
 log = logging.getLogger("ammt.transport")
@@ -49,6 +53,8 @@ T = TypeVar("T", MasterToSlave, SlaveToMaster, SlaveTelemetry)
 
 ENCODING = "application/msgpack"
 JSON = zenoh.Encoding.APPLICATION_JSON
+SEALED = zenoh.Encoding.APPLICATION_OCTET_STREAM
+"""A reply sealed with the pair key (`bridge.wire.control`): msgpack and a MAC."""
 """The encoding of every query reply (status, link, router status, errors)."""
 PAIR_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 MODES = ("peer", "client", "router")
@@ -83,6 +89,23 @@ def check_endpoint(ep: object) -> str:
             f"HOST:PORT with a port 0-65535)"
         )
     return ep
+
+
+def on_loopback(ep: str) -> bool:
+    """Whether an endpoint stays on this host: 127.0.0.0/8, ::1, localhost, or a Unix
+    socket. Any other address (a LAN address, 0.0.0.0, a host name) reaches others."""
+    if ep.startswith("unixsock-stream/"):
+        return True
+    m = ENDPOINT_RE.match(ep)
+    if m is None:
+        return False
+    host = m["host"].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: wherever it resolves
 
 
 def listens_everywhere(ep: str) -> bool:
@@ -214,18 +237,23 @@ def open_session(tc: TransportConfig, configure: ConfigHook | None = None) -> ze
 
 
 def query_json(
-    session: zenoh.Session, selector: str, timeout: float = 2.0
+    session: zenoh.Session,
+    selector: str,
+    timeout: float = 2.0,
+    payload: bytes | None = None,
+    raw: bool = False,
 ) -> list[tuple[str | None, bool, Any]]:
     """Every reply to a query, as (reply key, ok, decoded JSON), in arrival order. Target ALL
     and consolidation NONE: a wildcard (`ammt/<pair>/*/status`) gets one reply per answering
     queryable, not only the first. An error reply has no key (None) and ok False; a payload
-    that is not JSON comes back as its text."""
+    that is not JSON comes back as its text; `raw`: every payload as its bytes."""
     out: list[tuple[str | None, bool, Any]] = []
     replies = session.get(
         selector,
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
         timeout=timeout,
+        payload=payload,
     )
     for r in replies:
         sample = r.ok
@@ -236,12 +264,44 @@ def query_json(
             key, data = None, r.err.payload.to_bytes()
         else:
             continue
-        try:
-            value: Any = json.loads(data)
-        except ValueError:
-            value = data.decode("utf-8", "replace")
-        out.append((key, sample is not None, value))
+        out.append((key, sample is not None, data if raw else _json_or_text(data)))
     return out
+
+
+def query_control(
+    session: zenoh.Session,
+    selector: str,
+    purpose: str,
+    control: ControlAuth | None,
+    body: bytes = b"",
+    timeout: float = 2.0,
+) -> list[tuple[str | None, bool, Any]]:
+    """`query_json` for a status or link query (`purpose`): without `control`, the same,
+    with `body` (JSON) as its payload; with it (the pair's key), the request sealed and
+    every reply opened: a reply not sealed with the key for this request comes back as an
+    error (None, False, {"error": ...}), so nothing an outsider answers is taken."""
+    if control is None:
+        return query_json(session, selector, timeout, payload=body or None)
+    sealed, nonce = control.request(purpose, body, time.time_ns())
+    out: list[tuple[str | None, bool, Any]] = []
+    for key, ok, value in query_json(session, selector, timeout, payload=sealed, raw=True):
+        if not ok:
+            out.append((key, ok, _json_or_text(value)))
+            continue
+        try:
+            opened = control.open_reply(purpose, nonce, value)
+        except WireError:
+            out.append((None, False, {"error": f"{key}: a reply not sealed with the pair key"}))
+            continue
+        out.append((key, True, _json_or_text(opened)))
+    return out
+
+
+def _json_or_text(data: bytes) -> Any:
+    try:
+        return json.loads(data)
+    except ValueError:
+        return data.decode("utf-8", "replace")
 
 
 def control_publisher(session: zenoh.Session, key: str, lossless: bool = False) -> zenoh.Publisher:
@@ -448,14 +508,19 @@ def parse_link_query(parameters: str, payload: bytes | None) -> dict[str, Any]:
 
 @dataclass
 class RoleEndpoints:
-    """What every service declares: liveliness, status and link queryables."""
+    """What every service declares: liveliness, status and link queryables. With `control`
+    (the pair's key) a query is answered only when sealed with the key, and the answer is
+    sealed (`bridge.wire.control`); any other query gets `REFUSAL`, changes nothing and is
+    counted in `refused` (by kind), which the status reports."""
 
     session: zenoh.Session
     keys: Keys
     role: str
     status: Callable[[], dict]
     pump: ShimPump
+    control: ControlAuth | None = None
     handles: list = field(default_factory=list)
+    refused: Counter[str] = field(default_factory=Counter)
 
     def declare(self, token: bool = True) -> None:
         """The status and link queryables, and the liveliness token unless `token` is False
@@ -469,19 +534,58 @@ class RoleEndpoints:
     def declare_token(self) -> None:
         self.handles.append(self.session.liveliness().declare_token(self.keys.alive(self.role)))
 
+    def _opened(self, query: zenoh.Query, purpose: str) -> tuple[bytes | None, bytes | None]:
+        """(the request's body, its nonce): the payload as it came without a key; with one,
+        the sealed request opened, or (None, None) once refused (answered, counted)."""
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        if self.control is None:
+            return payload, None
+        try:
+            req = self.control.open_request(purpose, payload or b"", time.time_ns())
+        except WireError as e:
+            self.refused[f"{purpose}:{e.kind}"] += 1
+            if sum(self.refused.values()) == 1:
+                log.warning("refused a %s query without the pair key (%s); counted", purpose, e)
+            self._reply_err(query, REFUSAL.format(purpose=purpose))
+            return None, None
+        return req.body, req.nonce
+
+    def _answer(self, query: zenoh.Query, purpose: str, key: str, value: object, nonce) -> None:
+        if self.control is None:
+            reply_json(query, key, value)
+        else:
+            sealed = self.control.reply(purpose, nonce, json.dumps(value).encode())
+            query.reply(key, sealed, encoding=SEALED)
+
     def _on_status(self, query: zenoh.Query) -> None:
         try:
-            reply_json(query, self.keys.status(self.role), self.status())
+            _, nonce = self._opened(query, "status")
+            if self.control is not None and nonce is None:
+                return
+            value = self.status()
+            if isinstance(value, dict):
+                value = {
+                    **value,
+                    "control_plane": {
+                        "authenticated": self.control is not None,
+                        "refused": dict(self.refused),
+                    },
+                }
+            self._answer(query, "status", self.keys.status(self.role), value, nonce)
         except Exception as e:  # never let a query kill the service
             log.warning("status query failed: %s", e)
 
     def _on_link(self, query: zenoh.Query) -> None:
         # A bad query gets an error reply, {"error": "<one line>"}, and changes nothing;
-        # nothing raised here reaches the service.
+        # nothing raised here reaches the service. With a key the changes are in the sealed
+        # body (the query's parameters, which nobody signs, are not read).
         try:
+            body, nonce = self._opened(query, "link")
+            if self.control is not None and nonce is None:
+                return
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else None
-                changes = parse_link_query(str(query.parameters), payload)
+                params = "" if self.control is not None else str(query.parameters)
+                changes = parse_link_query(params, body)
                 if changes:
                     old = self.pump.settings
                     new = self.pump.change_settings(**changes)
@@ -491,7 +595,8 @@ class RoleEndpoints:
                 log.info("link query refused: %s", _one_line(e))
                 self._reply_err(query, _one_line(e))
                 return
-            reply_json(query, self.keys.link(self.role), self.pump.settings.as_dict())
+            value = self.pump.settings.as_dict()
+            self._answer(query, "link", self.keys.link(self.role), value, nonce)
         except Exception as e:
             log.warning("link query failed: %s", _one_line(e))
             self._reply_err(query, f"link query failed: {_one_line(e)}")
@@ -501,7 +606,7 @@ class RoleEndpoints:
         try:
             query.reply_err(json.dumps({"error": message}), encoding=JSON)
         except Exception as e:  # the querier gone, the session closing
-            log.warning("link query error reply failed: %s", _one_line(e))
+            log.warning("query error reply failed: %s", _one_line(e))
 
 
 def reply_json(query: zenoh.Query, key: str, value: object) -> None:

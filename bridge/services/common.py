@@ -23,6 +23,7 @@ from bridge.services.stall import End, PeerLosses
 from bridge.wire.auth import Authenticator, PairKeyError, load_key
 from bridge.wire.clock import SHIFT_NS
 from bridge.wire.config import ConfigError
+from bridge.wire.control import ControlAuth
 from bridge.wire.timesync import ClockSync
 
 STATS_WINDOW = 2000
@@ -273,6 +274,10 @@ class ServiceBase:
     def auth(self, direction: str) -> Authenticator | None:
         """The authenticator of `direction` with this pair's key (None without a key)."""
         return Authenticator(self.key, self.cfg.transport.pair, direction) if self.key else None
+
+    def control_auth(self) -> ControlAuth | None:
+        """The control plane's seals with this pair's key (None without a key)."""
+        return ControlAuth(self.key, self.cfg.transport.pair) if self.key else None
 
     def log_limits(self, limits: Any, p0: Any) -> None:
         """The receive-side limits in force (and the slave's start position, the box's

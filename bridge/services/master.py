@@ -189,6 +189,7 @@ class MasterService(ServiceBase):
                 cfg.link,
                 self.status,
                 seed=cfg.sim.seed,
+                control=self.control_auth(),
             ) as ep:
                 self.endpoint = ep
                 self.last_pump = ep.pump

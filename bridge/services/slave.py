@@ -172,6 +172,7 @@ class SlaveService(ServiceBase):
                 cfg.link,
                 self.status,
                 seed=cfg.sim.seed + 1,
+                control=self.control_auth(),
             ) as ep:
                 self.endpoint = ep
                 self.last_pump = ep.pump

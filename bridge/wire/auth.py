@@ -3,11 +3,11 @@
 With a pair key (32 random bytes, kept in a file both hosts hold: `ammt demo` makes a fresh
 one per run), every message carries HMAC-SHA256(key, context || payload) truncated to
 `MAC_BYTES`, appended to the msgpack payload. The context names the pair and the direction
-(`m2s`, `s2m`, `telemetry`, `pair-request`, `pair-reply`), so a message of one direction or
-pair cannot be replayed as another. A receiver with a key drops every message without a
-valid MAC before decoding it: nothing unauthenticated reaches a controller. What the MAC does
-not stop (a replay of a valid message of the same direction) the pairing and sequence rules
-do (`bridge.net.pairing`).
+(`m2s`, `s2m`, `telemetry`, `pair-request`, `pair-reply`, and the control plane's requests
+and replies), so a message of one direction or pair cannot be replayed as another. A
+receiver with a key drops every message without a valid MAC before decoding it: nothing
+unauthenticated reaches a controller. What the MAC does not stop (a replay of a valid
+message of the same direction) the pairing and sequence rules do (`bridge.net.pairing`).
 
 Logs hold the payloads without the MAC (the MAC is the transport's envelope).
 """
@@ -30,7 +30,18 @@ KEY_BYTES = 32
 MAC_BYTES = 16
 """128 bits: the truncation HMAC-SHA256 is commonly used at (RFC 4868 uses 128 for
 HMAC-SHA-256-128); a forgery needs about 2^128 tries."""
-DIRECTIONS = ("m2s", "s2m", "telemetry", "pair-request", "pair-reply")
+DIRECTIONS = (
+    "m2s",
+    "s2m",
+    "telemetry",
+    "pair-request",
+    "pair-reply",
+    "status-request",
+    "status-reply",
+    "link-request",
+    "link-reply",
+)
+"""The contexts a MAC is made for; the control plane's are `bridge.wire.control`'s."""
 
 
 class PairKeyError(ValueError):

@@ -162,11 +162,7 @@ def test_replays_after_the_slave_is_killed_do_not_keep_the_master_rendering(pair
 def test_with_a_pair_key_unauthenticated_messages_never_arrive(pair_factory, tmp_path):
     key = generate_key(tmp_path / "pair.key")
     other = generate_key(tmp_path / "other.key")
-    cfg = tmp_path / "pairing.toml"
-    cfg.write_text(f'[pairing]\nkey_file = "{key}"\n')
-    pair = pair_factory(
-        delay_ms=20.0, duration_s=14.0, extra_master=["-c", str(cfg)], extra_slave=["-c", str(cfg)]
-    )
+    pair = pair_factory(delay_ms=20.0, duration_s=14.0, key=key)
     pair.start_slave()
     pair.start_master()
     st = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")

@@ -94,11 +94,7 @@ def figures(pair: Pair, t0: float, t1: float) -> dict[str, float]:
 @pytest.mark.parametrize("direction", ["s2m", "m2s"])
 def test_a_two_second_cut_during_the_hold(pair_factory, tmp_path, direction):
     key = generate_key(tmp_path / "pair.key")
-    cfg = tmp_path / "pairing.toml"
-    cfg.write_text(f'[pairing]\nkey_file = "{key}"\n')
-    pair = pair_factory(
-        delay_ms=50.0, duration_s=20.0, extra_master=["-c", str(cfg)], extra_slave=["-c", str(cfg)]
-    )
+    pair = pair_factory(delay_ms=50.0, duration_s=20.0, key=key)
     pair.start_slave()
     pair.start_master()
     # the operator holds from 0.9 x 4 N on, for 5 s: cut 1 s into it

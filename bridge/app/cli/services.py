@@ -104,6 +104,40 @@ def refuse_real_drivers_without_key(cfg: Any, role: str, insecure: bool) -> None
         )
 
 
+def refuse_open_endpoints(cfg: Any, role: str, insecure: bool) -> list[str]:
+    """A service without a pair key or TLS stays on this host: a listen or connect
+    endpoint off loopback is refused (`ConfigError`, exit 2) unless --insecure. Returns the
+    warnings to log: listening on every interface without TLS (who can reach it)."""
+    from bridge.net.transport import listens_everywhere, on_loopback
+    from bridge.wire.config import ConfigError
+
+    tc = cfg.transport
+    tls = tc.security.enabled
+    keyed = bool(cfg.pairing.key_file)
+    open_eps = [ep for ep in (*tc.listen, *tc.connect) if not on_loopback(ep)]
+    if open_eps and not (keyed or tls) and not insecure:
+        raise ConfigError(
+            f"the {role} would talk over {', '.join(open_eps)} with neither a pair key nor "
+            "TLS, so anyone who reaches it could read, cut or take over the pair: give it a "
+            "key (`ammt key -o FILE`, then --key FILE on both hosts) or certificates "
+            "(`ammt certs init`, [security]), or pass --insecure"
+        )
+    warnings = []
+    wide = [ep for ep in tc.listen if listens_everywhere(ep)]
+    if wide and not tls:
+        warnings.append(
+            f"the {role} listens on every interface ({', '.join(wide)}) without TLS: any host "
+            "that reaches this port can open a link to the pair"
+            + (" (the pair key refuses what it sends)" if keyed else "")
+        )
+    if open_eps and not (keyed or tls):
+        warnings.append(
+            f"--insecure: the {role} talks over {', '.join(open_eps)} unauthenticated; anyone "
+            "who reaches it can command the pair"
+        )
+    return warnings
+
+
 def load_service_config(args: argparse.Namespace, role: str) -> Any:
     """The master or slave config of `-c` and the flags, checked (registry included) before
     anything starts; a bad value a flag gave names the flag."""
@@ -128,7 +162,10 @@ def cmd_service(args: argparse.Namespace) -> int:
     role = args.command
     cfg = load_service_config(args, role)
     refuse_real_drivers_without_key(cfg, role, args.insecure)
+    open_warnings = refuse_open_endpoints(cfg, role, args.insecure)
     log = setup_logging(role, args.verbose)
+    for w in open_warnings:
+        log.warning(w)  # each its own text: the repeat filter keys on it
     from bridge.services.memtrace import start_from_env
 
     start_from_env(role)  # AMMT_TRACEMALLOC=DIR: the memory-growth diagnostic
@@ -409,17 +446,35 @@ def cmd_query(args: argparse.Namespace) -> int:
     reachable. Exit 0 when every role asked answered, 1 when one did not, 2 on an error
     reply (a refused link setting)."""
     from bridge.net.router import ROUTER_STATUS_QUERY
-    from bridge.net.transport import TransportError, open_session, parse_link_query, query_json
+    from bridge.net.transport import (
+        TransportError,
+        open_session,
+        parse_link_query,
+        query_control,
+        query_json,
+    )
+    from bridge.wire.auth import PairKeyError, load_key
+    from bridge.wire.control import ControlAuth
 
     what = "status" if args.command == "status" else "link"
     tc = tool_transport(args, args.pair)
-    params = ""
+    control = None
+    if getattr(args, "key", None):
+        try:
+            control = ControlAuth(load_key(args.key), args.pair)
+        except PairKeyError as e:
+            raise ConfigError(str(e)) from None
+    params, body = "", b""
     if what == "link" and args.settings:
         try:
-            parse_link_query(";".join(args.settings), None)  # fail here, not in the service
+            # checked here, not in the service; with a key sealed in the body
+            changes = parse_link_query(";".join(args.settings), None)
         except ValueError as e:
             raise ConfigError(str(e)) from None
-        params = "?" + ";".join(args.settings)
+        if control is None:
+            params = "?" + ";".join(args.settings)
+        else:
+            body = json.dumps(changes).encode()
     root = f"ammt/{args.pair}"
     if args.role == "router":
         key = ROUTER_STATUS_QUERY
@@ -433,7 +488,12 @@ def cmd_query(args: argparse.Namespace) -> int:
         print(f"ammt {what}: {e}", file=sys.stderr)
         return 1
     try:
-        replies = query_json(session, key + params, timeout=args.timeout)
+        if args.role == "router":
+            replies = query_json(session, key, timeout=args.timeout)
+        else:
+            replies = query_control(
+                session, key + params, what, control, body, timeout=args.timeout
+            )
     finally:
         session.close()
     errors = [v.get("error", v) if isinstance(v, dict) else v for _, ok, v in replies if not ok]
@@ -650,7 +710,8 @@ def _add_service_parser(sub: Subparsers, role: str) -> None:
     p.add_argument(
         "--insecure",
         action="store_true",
-        help="allow real drivers without a pair key (no message authentication)",
+        help="allow real drivers, and endpoints off this host, without a pair key or TLS "
+        "(no authentication)",
     )
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_service)
@@ -722,6 +783,12 @@ def _add_query_parsers(sub: Subparsers) -> None:
             type=finite_float(0.0, 600.0, lo_open=True, of="seconds"),
             default=2.0,
             help="seconds to wait for the answers (default 2)",
+        )
+        q.add_argument(
+            "--key",
+            metavar="FILE",
+            help="the pair key file of a keyed pair (`ammt key -o FILE`): the query is "
+            "sealed with it and only answers sealed with it are taken",
         )
         add_security_args(q)
         q.set_defaults(func=cmd_query)
