@@ -394,7 +394,9 @@ def run_on(pair: NetnsPair, opts: RunOptions) -> dict:
         add_tbf(pair, opts)
     link = {"delay_ms": opts.delay_ms, "jitter_ms": opts.jitter_ms, "loss": opts.loss}
     name = f"nn{pair.tag.replace('-', '')}"
-    common = ["--pair", name, "--scheme", opts.scheme]
+    # the veth's addresses are off loopback, where a pair without a key or TLS needs
+    # --insecure; these namespaces hold nothing else (no route, no other interface)
+    common = ["--pair", name, "--scheme", opts.scheme, "--insecure"]
     endpoint = f"tcp/{SLAVE_ADDR}:{PORT}"
     before = {s.role: pair.counters(s) for s in (pair.master, pair.slave)}
     lo_before = {s.role: pair.counters(s, "lo") for s in (pair.master, pair.slave)}

@@ -273,7 +273,10 @@ class PairingServer:
             self.refused[kind] += 1
             first = self.refused[kind] == 1
         (log.warning if first else log.debug)("refused a pairing request: %s", why)
-        self._reply(query, PairReply(False, self.slave_boot, 0, why))
+        # a refusal names what was wrong in words, and nothing of this slave: no
+        # incarnation, sequence number or parameter digest (with the digest of a refusal an
+        # outsider made its next request match, then paired once the link was cut)
+        self._reply(query, PairReply(False, 0, 0, why))
 
     def _reply(self, query: zenoh.Query, reply: PairReply) -> None:
         data = reply.to_wire()
@@ -292,11 +295,21 @@ class PairingServer:
             except WireError as e:
                 self._refuse(query, f"invalid request ({e})", e.kind)
                 return
-            if req.scheme != self.scheme or req.params != self.params:
+            if req.scheme != self.scheme:
+                self._refuse(
+                    query, f"the master runs {req.scheme}, this slave {self.scheme}", "mismatch"
+                )
+                return
+            if req.params != self.params:
+                log.info(
+                    "the refused master's control parameters %s, this slave's %s",
+                    req.params,
+                    self.params,
+                )
                 self._refuse(
                     query,
-                    f"the master runs {req.scheme} (parameters {req.params}), "
-                    f"this slave {self.scheme} ({self.params})",
+                    "the master's control parameters differ from this slave's (both sides "
+                    "need the same [control] settings)",
                     "mismatch",
                 )
                 return
