@@ -147,6 +147,13 @@ class ServiceBase:
             except ValueError as e:
                 raise ConfigError(f"[security] {e}") from None
         key = self.key = self._load_key(cfg)
+        if key is None and not cfg.transport.security.enabled:
+            logging.getLogger(f"ammt.{self.role}").warning(
+                "the pair is unauthenticated (no pair key, no TLS): any process that reaches "
+                "its endpoint can read its status, change its link and pair in place of "
+                "the %s; give both services --key FILE (`ammt key -o FILE`)",
+                "slave" if self.role == "master" else "master",
+            )
         rx_dir, tx_dir = self.rx_topic.split("/")[1], self.tx_topic.split("/")[1]
         self.tx_auth = Authenticator(key, pair, tx_dir) if key else None
         from bridge.logs.session import jsonable

@@ -132,3 +132,6 @@ def test_a_refused_pair_request_tells_nothing_of_the_slave(pair_factory):
     assert "control parameters differ" in reasons[0] and "runs mmt" in reasons[1], reasons
     assert pair.status("slave")["pairing"]["peer"] is None
     assert pair.stop("slave") == 0
+    # an unkeyed pair says so at start, in one line
+    log = (pair.tmp / "slave1.log").read_text()
+    assert log.count("the pair is unauthenticated") == 1, log
