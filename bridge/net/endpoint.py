@@ -17,7 +17,7 @@ from bridge.net.transport import (
     TransportError,
     control_publisher,
     open_session,
-    query_json,
+    query_control,
 )
 from bridge.wire.control import ControlAuth
 from bridge.wire.link import LinkSettings
@@ -92,22 +92,50 @@ class Endpoint:
 
     def refuse_if_running(self, role: str) -> None:
         """A second process of this role for the same pair is refused at start: one line,
-        before it touches anything. Then this one's liveliness token is declared."""
+        before it touches anything. Then this one's liveliness token is declared.
 
-        def others() -> int:
+        With the pair key, presence is proven: another process of the role counts only if
+        it answers a sealed status query with a sealed reply (measured before: an
+        outsider's bare liveliness token kept the real master from starting). A token
+        without such an answer is logged and ignored. Without a key there is nothing to
+        prove with, and a token counts."""
+
+        def tokens() -> int:
             replies = self.session.liveliness().get(self.keys.alive(role), timeout=0.3)
             return sum(r.ok is not None for r in replies)
 
+        def others() -> int:
+            if self.roles.control is None:
+                return tokens()
+            mine = self.roles.status().get("boot")
+            key = self.keys.status(role)
+            answers = query_control(self.session, key, "status", self.roles.control, b"", 1.0)
+            return sum(
+                ok and got == key and isinstance(v, dict) and v.get("boot") != mine
+                for got, ok, v in answers
+            )
+
         if not self._announced:
-            # the peers' tokens reach a new session within a few hundred ms: ask twice
+            # the peers' tokens and queryables reach a new session within a few hundred ms:
+            # ask again
             n = others()
-            if n < 1:
+            for _ in range(2 if self.roles.control is not None else 1):
+                if n >= 1:
+                    break
                 time.sleep(0.3)
                 n = others()
             if n >= 1:
                 raise TransportError(
                     f"another {role} is already running on {self.keys.root}: refusing to start "
                     f"a second one (stop it, or use another --pair)"
+                )
+            if self.roles.control is not None and tokens() >= 1:
+                log.warning(
+                    "a liveliness token of a %s is declared on %s, but nothing answers with "
+                    "the pair key: not a %s of this pair; starting",
+                    role,
+                    self.keys.root,
+                    role,
                 )
         self.announce()
 
@@ -126,7 +154,7 @@ class Endpoint:
 
     def query_status(self, peer: str) -> dict | None:
         key = self.keys.status(peer)
-        for got, ok, value in query_json(self.session, key, timeout=2.0):
+        for got, ok, value in query_control(self.session, key, "status", self.roles.control):
             if ok and got == key and isinstance(value, dict):
                 return value
         return None

@@ -16,7 +16,7 @@ import pytest
 from pairs import Pair
 
 from bridge.net.pairing import PairReply, PairRequest, pair_key
-from bridge.net.transport import query_control, query_json
+from bridge.net.transport import TransportConfig, open_session, query_control, query_json
 from bridge.wire.auth import generate_key, load_key
 from bridge.wire.control import REFUSAL, ControlAuth
 
@@ -135,3 +135,41 @@ def test_a_refused_pair_request_tells_nothing_of_the_slave(pair_factory):
     # an unkeyed pair says so at start, in one line
     log = (pair.tmp / "slave1.log").read_text()
     assert log.count("the pair is unauthenticated") == 1, log
+
+
+def test_a_foreign_token_keeps_no_keyed_service_from_starting(pair_factory, tmp_path):
+    """Measured before: an outsider's liveliness token `ammt/<pair>/master/alive` kept the
+    real master from starting. With the key a token proves nothing: the master starts (one
+    warning) and pairs; a second master holding the key is still refused, by a sealed
+    answer."""
+    key = generate_key(tmp_path / "pair.key")
+    held = tmp_path / "master.toml"  # running until its duration, past the task's end
+    held.write_text("[master]\nstop_when_done = false\n")
+    pair: Pair = pair_factory(
+        delay_ms=20.0, duration_s=30.0, key=key, extra_master=["-c", str(held)]
+    )
+    pair.start_slave()
+    # a client of the slave, as a tool is: the slave routes its token to the master
+    outsider = open_session(
+        TransportConfig(pair=pair.pair, mode="client", connect=(pair.endpoint,))
+    )
+    squat = outsider.liveliness().declare_token(f"ammt/{pair.pair}/master/alive")
+    try:
+        pair.start_master()
+        pair.wait_master_state(lambda s: s["f_m"] > 1.0, 30, "contact despite the token")
+        log = (pair.tmp / "master.log").read_text()
+        assert "nothing answers with the pair key" in log, log[-2000:]
+        second = subprocess.run(
+            # connected to the first master itself (two peers do not route for each other)
+            [sys.executable, "-m", "bridge.cli", "master", "--pair", pair.pair, "--connect",
+             str(pair.master_endpoint), "--key", str(key), "--no-log", "--duration", "3"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert second.returncode != 0 and "another master is already running" in second.stderr, (
+            second.stderr
+        )
+    finally:
+        squat.undeclare()
+        outsider.close()
+    assert pair.stop("master") == 0
+    assert pair.stop("slave") == 0
