@@ -164,8 +164,11 @@ def test_replay_as_slave_with_a_wrong_key_is_refused(slave_log, tmp_path, pair_f
     with open(log, "w") as fh:
         r = replay_proc(
             str(slave_log), "--as-slave", *key_args, "--pair", p.pair,
-            "--listen", p.endpoint, "--wait-peer", "8", log=fh,
+            "--listen", p.endpoint, "--wait-peer", "20", log=fh,
         )  # fmt: skip
+    # the replay waits past the master's start and its 6 s of requests: a loaded machine
+    # took more than 8 s to start a master, and the replay, having seen no request, could
+    # not say why
     try:
         wait_for(lambda: "waiting up to" in log.read_text(), 30, lambda: log.read_text())
         p.start_master()

@@ -60,7 +60,11 @@ def test_demo_end_to_end_two_processes(tmp_path):
     assert s["max_force_jump_N"] < 1e-9  # eq. (12) through two processes and a network
     assert s["mean_force_window_N"] > 3.0  # contact reached and held near 4 N
     assert 49.0 < s["delay_m2s_ms_p50"] < 60.0 and 49.0 < s["delay_s2m_ms_p50"] < 60.0
-    assert s["rejected"] == 0
+    # nothing malformed, foreign or forged; a loaded machine's late messages ("old") are
+    # silence, not a reject of the link's doing
+    for role, way in (("master", "s2m"), ("slave", "m2s")):
+        summary = json.loads((tmp_path / role / "summary.json").read_text())
+        assert set(summary[way]["rejected"]) <= {"unpaired", "before-pairing", "overtaken", "old"}
     # every message numbered is accounted for, each direction: before the first received,
     # received, missing between, after the newest (a row the servo's ring dropped is a
     # number never sent; the links here lose nothing, the end of the run only)
@@ -170,10 +174,16 @@ def test_malformed_input_is_rejected_counted_and_harmless(pair_factory):
         time.sleep(0.3)
     for p in pubs.values():
         p.undeclare()
+    kinds = {"undecodable", "size", "shape", "type", "version", "range", "nonfinite"}
+
+    def malformed(inbox: dict) -> int:
+        """Rejects of the malformed kinds (a loaded machine adds "old" ones of its own)."""
+        return sum(v for k, v in inbox["rejected"].items() if k in kinds)
+
     wait_for(
         lambda: (
-            pair.status("master")["s2m"]["rejected_total"] >= 5 * len(s2m_bad)
-            and pair.status("slave")["m2s"]["rejected_total"] >= 5 * len(m2s_bad)
+            malformed(pair.status("master")["s2m"]) >= 5 * len(s2m_bad)
+            and malformed(pair.status("slave")["m2s"]) >= 5 * len(m2s_bad)
         ),
         30,
         lambda: (pair.status("master"), pair.status("slave")),
@@ -185,12 +195,12 @@ def test_malformed_input_is_rejected_counted_and_harmless(pair_factory):
     assert master["isolation"] == "process" and master["servo"]["pid"] > 0, master
     for st in (master, slave):
         assert st["loop"]["run"]["ticks"] > 0 and st["loop"]["worst_second"]["ticks"] > 0
-    assert master["s2m"]["rejected_total"] == 5 * len(s2m_bad), master["s2m"]
-    assert slave["m2s"]["rejected_total"] == 5 * len(m2s_bad), slave["m2s"]
-    kinds = {"undecodable", "size", "shape", "type", "version", "range", "nonfinite"}
-    # messages in flight around the handshake are dropped too, under kinds of their own
-    assert kinds == set(master["s2m"]["rejected"]) - QUIET_KINDS
-    assert kinds == set(slave["m2s"]["rejected"]) - QUIET_KINDS
+    assert malformed(master["s2m"]) == 5 * len(s2m_bad), master["s2m"]
+    assert malformed(slave["m2s"]) == 5 * len(m2s_bad), slave["m2s"]
+    # messages in flight around the handshake are dropped too, under kinds of their own,
+    # and so are messages a loaded machine held back ("old")
+    assert kinds == set(master["s2m"]["rejected"]) - QUIET_KINDS - {"old"}
+    assert kinds == set(slave["m2s"]["rejected"]) - QUIET_KINDS - {"old"}
     assert pair.wait_master(60) == 0
     assert pair.stop("slave") == 0
     m = pair.summary("master")["metrics"]
