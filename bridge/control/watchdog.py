@@ -52,6 +52,12 @@ class ArrivalWatchdog:
         self._t_last: int | None = None
         self._seen = False
 
+    @property
+    def seen(self) -> bool:
+        """Whether a message has ever arrived (before the first, nothing is rendered and
+        the watchdog does not trip: there is nothing to fail from)."""
+        return self._seen
+
     def step(self, now_ns: int, last_arrival_ns: int | None, render_through: bool = True) -> float:
         dt = 0 if self._t_last is None else now_ns - self._t_last
         self._t_last = now_ns

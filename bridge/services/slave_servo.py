@@ -192,7 +192,10 @@ class SlaveServo(ServoRole):
                 t_extras = now
                 self._write_extras()
             i += 1
-            gone = net.gone(safe=wd.tripped)
+            # safe: holding, or never commanded (a watchdog that never heard a master does
+            # not trip, and such a servo, its network process killed, ran on orphaned at
+            # SCHED_FIFO for over an hour); `make_safe` holds the robot on the way out
+            gone = net.gone(safe=wd.tripped or tk.holding or not wd.seen)
             if gone is not None:
                 return gone
             if dur_ns and now - t0 >= dur_ns:
