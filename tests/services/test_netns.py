@@ -152,7 +152,10 @@ def test_b_a_kernel_rate_limit_below_the_traffic(netns, shim_run):
         delay_ms=DELAY_MS,
         jitter_ms=JITTER_MS,
         tbf_kbps=rates,
-        tbf_at_force_N=2.5,  # the pair is pressing when the limit hits
+        # the pair is pressing when the limit hits, early enough in the press that the 4 s
+        # hold ends before the master does (at 2.5 N, reached 19 s in under load, the
+        # master's run ended first)
+        tbf_at_force_N=1.0,
         tbf_hold_s=4.0,
     )
     assert [what.split(" ")[:2] for what, _ in f["events"]] == [
