@@ -342,11 +342,13 @@ class SlaveServiceConfig:
 
 
 STANDIN_KEYS = {"fri", "netft", "send_period_ms", "noise_std", "rt_priority"}
-STANDIN_RT_PRIORITY = 60
+STANDIN_RT_PRIORITY = 40
 """The stand-ins' threads ask for SCHED_FIFO at this priority by default (0: they do not):
 they simulate a controller and a sensor that have processors of their own, so the load of
-the machine they share with the slave must not starve them; below the servos' (70, 80)
-and their drivers' I/O threads (69, 79), which preempt them."""
+the machine they share with the slave must not starve them; below the servos' (70, 80),
+their drivers' I/O threads (69, 79) and both network paths (50, 60), which preempt them:
+real hardware takes none of the bridge's CPU time (at 60 they outranked the slave's
+message path, whose heartbeat was 0.2-0.35 s late in the demos of a loaded test suite)."""
 STANDIN_SEND_PERIODS_MS = (1, 2, 5, 10)
 """The send periods an FRI controller offers (the stand-in's too)."""
 

@@ -76,7 +76,7 @@ def test_demo_with_the_slave_on_the_fri_and_netft_drivers(tmp_path):
         # the two the drivers declare, no other thread of the servo's process
         names = sorted(n.split("-")[0] for n in io.removeprefix("SCHED_FIFO 69: ").split(", "))
         assert names == ["fri", "netft"], sv
-        assert "threads: SCHED_FIFO 60" in st, st
+        assert "threads: SCHED_FIFO 40" in st, st
     else:
         assert "io_threads" not in sv and "threads: SCHED_OTHER" in st, (sv, st)
 
