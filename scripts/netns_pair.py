@@ -455,6 +455,13 @@ def run_on(pair: NetnsPair, opts: RunOptions) -> dict:
     finally:
         if watcher is not None:
             watcher.close()
+    if t_shaped is not None and opts.tbf_hold_s and opts.tbf_at_force_N is not None:
+        # the master's run ended within the hold (a loaded machine reached the force late):
+        # the limit comes off here, and the figures are of the shorter hold
+        qdiscs = {s.role: pair.qdisc_stats(s) for s in (pair.master, pair.slave)}
+        remove_qdiscs(pair)
+        held = time.monotonic() - t_shaped
+        events.append((f"tbf removed at the master's end, after {held:.1f} s", time.monotonic()))
     master_rc = pair.stop("master", 1.0) if master.poll() is None else master.returncode
     samples.append((time.monotonic(), pair.counters(pair.master), pair.counters(pair.slave)))
     slave_rc = pair.stop("slave")
