@@ -16,15 +16,15 @@ from bridge.wire.auth import generate_key
 @pytest.mark.parametrize(
     ("ep", "loopback"),
     [
-        ("tcp/127.0.0.1:7447", True),
-        ("tcp/127.0.0.2:30200", True),
-        ("tcp/[::1]:7447", True),
-        ("tcp/localhost:7447", True),
+        ("tcp/127.0.0.1:0", True),
+        ("tcp/127.0.0.2:0", True),
+        ("tcp/[::1]:0", True),
+        ("tcp/localhost:0", True),
         ("unixsock-stream//tmp/x.sock", True),
-        ("tcp/0.0.0.0:7447", False),
-        ("tcp/[::]:7447", False),
-        ("tcp/192.0.2.20:7447", False),
-        ("tls/robot-pc:7447", False),
+        ("tcp/0.0.0.0:0", False),
+        ("tcp/[::]:0", False),
+        ("tcp/192.0.2.20:0", False),
+        ("tls/robot-pc:0", False),
     ],
 )
 def test_on_loopback(ep, loopback):
