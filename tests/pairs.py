@@ -26,7 +26,7 @@ from pathlib import Path
 import zenoh
 
 from bridge.app.demo import free_port
-from bridge.net.transport import TransportConfig, open_session, parse_link_query, query_control
+from bridge.net.transport import TransportConfig, open_session, query_control
 from bridge.wire.auth import load_key
 from bridge.wire.control import ControlAuth
 
@@ -165,16 +165,11 @@ class Pair:
 
     def query(self, selector: str, timeout: float = 2.0) -> dict | None:
         """The first answer to a status or link query (an error reply as {"error": ...}),
-        None when nobody answered. On a keyed pair a link query's parameters go sealed in
-        its body, as `ammt link --key` sends them."""
-        key, _, params = selector.partition("?")
-        purpose = key.rsplit("/", 1)[-1]
-        body = b""
-        if self.control is not None and params:
-            body = json.dumps(parse_link_query(params, None)).encode()
-            selector = key
+        None when nobody answered. On a keyed pair it is sealed, as `ammt link --key`
+        seals it (`query_control`)."""
+        purpose = selector.partition("?")[0].rsplit("/", 1)[-1]
         for _, ok, value in query_control(
-            self.open_session(), selector, purpose, self.control, body, timeout=timeout
+            self.open_session(), selector, purpose, self.control, timeout=timeout
         ):
             return value if ok else {"error": value}
         return None

@@ -109,7 +109,7 @@ class Endpoint:
                 return tokens()
             mine = self.roles.status().get("boot")
             key = self.keys.status(role)
-            answers = query_control(self.session, key, "status", self.roles.control, b"", 1.0)
+            answers = query_control(self.session, key, "status", self.roles.control, 1.0)
             return sum(
                 ok and got == key and isinstance(v, dict) and v.get("boot") != mine
                 for got, ok, v in answers

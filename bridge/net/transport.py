@@ -273,15 +273,18 @@ def query_control(
     selector: str,
     purpose: str,
     control: ControlAuth | None,
-    body: bytes = b"",
     timeout: float = 2.0,
 ) -> list[tuple[str | None, bool, Any]]:
-    """`query_json` for a status or link query (`purpose`): without `control`, the same,
-    with `body` (JSON) as its payload; with it (the pair's key), the request sealed and
+    """`query_json` for a status or link query (`purpose`): without `control`, the same;
+    with it (the pair's key), the request sealed, the selector's link parameters
+    (`?delay_ms=100`) moved into its sealed body (the service reads no unsigned ones), and
     every reply opened: a reply not sealed with the key for this request comes back as an
-    error (None, False, {"error": ...}), so nothing an outsider answers is taken."""
+    error (None, False, {"error": ...}), so nothing an outsider answers is taken. A bad
+    parameter raises ValueError (`parse_link_query`)."""
     if control is None:
-        return query_json(session, selector, timeout, payload=body or None)
+        return query_json(session, selector, timeout)
+    selector, _, params = selector.partition("?")
+    body = json.dumps(parse_link_query(params, None)).encode() if params else b""
     sealed, nonce = control.request(purpose, body, time.time_ns())
     out: list[tuple[str | None, bool, Any]] = []
     for key, ok, value in query_json(session, selector, timeout, payload=sealed, raw=True):

@@ -64,7 +64,7 @@ def test_demo_end_to_end_two_processes(tmp_path):
     # silence, not a reject of the link's doing
     for role, way in (("master", "s2m"), ("slave", "m2s")):
         summary = json.loads((tmp_path / role / "summary.json").read_text())
-        assert set(summary[way]["rejected"]) <= {"unpaired", "before-pairing", "overtaken", "old"}
+        assert set(summary[way]["rejected"]) <= QUIET_KINDS | {"old"}
     # every message numbered is accounted for, each direction: before the first received,
     # received, missing between, after the newest (a row the servo's ring dropped is a
     # number never sent; the links here lose nothing, the end of the run only)

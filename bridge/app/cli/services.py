@@ -464,17 +464,13 @@ def cmd_query(args: argparse.Namespace) -> int:
             control = ControlAuth(load_key(args.key), args.pair)
         except PairKeyError as e:
             raise ConfigError(str(e)) from None
-    params, body = "", b""
+    params = ""
     if what == "link" and args.settings:
         try:
-            # checked here, not in the service; with a key sealed in the body
-            changes = parse_link_query(";".join(args.settings), None)
+            parse_link_query(";".join(args.settings), None)  # fail here, not in the service
         except ValueError as e:
             raise ConfigError(str(e)) from None
-        if control is None:
-            params = "?" + ";".join(args.settings)
-        else:
-            body = json.dumps(changes).encode()
+        params = "?" + ";".join(args.settings)  # sealed in the body with a key
     root = f"ammt/{args.pair}"
     if args.role == "router":
         key = ROUTER_STATUS_QUERY
@@ -491,9 +487,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         if args.role == "router":
             replies = query_json(session, key, timeout=args.timeout)
         else:
-            replies = query_control(
-                session, key + params, what, control, body, timeout=args.timeout
-            )
+            replies = query_control(session, key + params, what, control, timeout=args.timeout)
     finally:
         session.close()
     errors = [v.get("error", v) if isinstance(v, dict) else v for _, ok, v in replies if not ok]
