@@ -26,6 +26,14 @@ Adaptive scheme (Sec. III, Fig. 4 and 5):
     held until the handle came back above the object (the operator fell through).
   - In HOLD_CONTACT, if the operator withdraws above the held position before ever pressing
     hard enough, the slave returns to FREE.
+  - A new master incarnation (a restarted master, or on an unkeyed pair any session that
+    paired after the old master's silence) starts the slave as from a fresh start: nothing
+    of the old master's contact carries over (no model, no force control); a slave that
+    was in contact holds where it is until the new master's position has come back to the
+    robot (HOLD_RELEASE), then moves freely and finds the contact again, so its force
+    follows a master only once that master's own model is built. Without this a session
+    that paired after a 150 ms cut took over force control at once and pressed at the
+    force limit.
   - After leaving a contact, a new one is looked for only once f_e has fallen below f_sn / 2
     (hysteresis), so a tool still touching the object at release does not start a second,
     phantom contact from the unloading; or once it has risen by f_sn above its lowest value
@@ -182,14 +190,40 @@ class SlaveController:
         touch that keeps the contact (`TOUCH_F_SN`); None otherwise."""
         self.seq = 0
         self.rejected_stale = 0
+        self.new_masters = 0
+        """Times another master incarnation than the last one was taken (a fresh start)."""
+        self._start_over = False
 
     def _receive(self, msg: MasterToSlave | None) -> None:
         if msg is None:
             return
-        if self.master is not None and msg.boot == self.master.boot and msg.seq <= self.master.seq:
-            self.rejected_stale += 1
-            return
+        old = self.master
+        if old is not None:
+            if msg.boot == old.boot and msg.seq <= old.seq:
+                self.rejected_stale += 1
+                return
+            if msg.boot != old.boot:
+                self._start_over = True
         self.master = msg
+
+    def _fresh_start(self, p_s: Vec3) -> None:
+        """Another master incarnation: forget the old master's contact (see the module's
+        docstring). In contact, hold here until the new master comes back to the robot."""
+        self.new_masters += 1
+        was_touching = self.mode in (_HOLD_CONTACT, _FORCE, _HOLD_RELEASE) or self.contact
+        self.seg.stop()
+        self.rls.reset()
+        self.fc.rls.reset()
+        self.k = 0.0
+        self.segment = 0
+        self.contact = False
+        self.touch = None
+        self.regain_until_ns = -1
+        self._resume = False
+        if self.adaptive and was_touching:
+            self._leave_contact(_HOLD_RELEASE)
+            self.x_hold = p_s
+            self.x_sd_release = -math.inf  # the new master's depth is no re-press
 
     def set_limits(self, limits: SafetyLimits, p_s: Vec3) -> None:
         """Guard this slave with receive-side limits (`bridge.control.limits`), starting
@@ -247,6 +281,9 @@ class SlaveController:
         self.fresh = fresh
         x_s = self._along(p_s)
         master = self.master
+        if self._start_over:
+            self._start_over = False
+            self._fresh_start(p_s)
         if self._resume:
             self._resume = False
             if self.mode is _FORCE and master is not None:

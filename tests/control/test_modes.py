@@ -709,3 +709,51 @@ def test_slave_holds_still_before_any_master_message():
     p_s = (0.01, 0.02, 0.03)
     assert slave.step(0, p_s, 0.0, None) == p_s
     assert slave.step(DT_NS, (0.0, 0.0, 0.0), 0.0, None) == p_s
+
+
+def intruder(seq: int, z: float, f_md: float, boot: int = 0xBAD) -> MasterToSlave:
+    """A master of another incarnation, commanding a deep position and a high force."""
+    return MasterToSlave(seq, seq * DT_NS, (0.0, 0.0, z), (0.0, 0.0, 0.0), f_md, True, boot=boot)
+
+
+@pytest.mark.parametrize("scheme", [Scheme.ADAPTIVE, Scheme.MMT])
+def test_a_new_master_incarnation_starts_the_slave_afresh(scheme):
+    """Measured before: a session that paired after the real master's 150 ms silence took
+    over force control at once and pressed at the force limit. Another master incarnation
+    now gets nothing of the old one's contact: the adaptive slave holds where it is while
+    the new master stays below the robot, moves freely once it has come back, and takes a
+    force command only after a contact of its own; the previous MMT's slave starts its
+    estimate over."""
+    p = ControlParams(scheme=scheme)
+    rows, _, slave = run(p, press_and_hold(0.5), lag_s=0.02)
+    was = rows[-1]
+    assert slave.contact and slave.k > 0.0
+    if scheme is Scheme.ADAPTIVE:
+        assert was.slave_mode is SlaveMode.FORCE
+    x_s = was.x_s
+    t0 = len(rows) * DT_NS
+    k_env = 300.0
+    held = []
+    for i in range(500):  # the intruder commands 20 mm deeper and 7 N
+        t = t0 + i * DT_NS
+        f_e = max(0.0, -k_env * x_s)
+        cmd = slave.step(t, (0.0, 0.0, x_s), f_e, intruder(i + 1, x_s - 0.02, 7.0))[2]
+        held.append(cmd)
+        if scheme is Scheme.ADAPTIVE:
+            x_s = cmd
+    assert slave.new_masters == 1
+    if scheme is Scheme.MMT:  # a contact of its own: a new episode, the estimate afresh
+        assert slave.episode == was.s2m.episode + 1 and slave.contact
+        return
+    assert slave.mode is SlaveMode.HOLD_RELEASE and not slave.contact
+    assert max(abs(c - was.x_s) for c in held) < 1e-12  # held, not pressed deeper
+    msg = slave.message(t0)
+    assert msg.k == 0.0 and not msg.contact
+    # the intruder comes back to the robot: free motion, tracking it (the same position
+    # as the robot: no force)
+    t = t0 + 500 * DT_NS
+    cmd = slave.step(t, (0.0, 0.0, x_s), max(0.0, -k_env * x_s), intruder(501, x_s + 0.001, 7.0))
+    assert slave.mode is SlaveMode.FREE and cmd[2] == pytest.approx(x_s + 0.001)
+    # a second switch of incarnation in FREE keeps the slave free, counted again
+    slave.step(t + DT_NS, (0.0, 0.0, x_s), 0.0, intruder(1, x_s + 0.001, 0.0, boot=0xF00))
+    assert slave.new_masters == 2 and slave.mode is SlaveMode.FREE
