@@ -187,6 +187,9 @@ class ServiceBase:
         """Builds a ring row's records (the tick and its extras) from its values."""
         self.pairings = 0
         """Handshakes completed (more than one: the pair was lost and re-formed)."""
+        self.new_peers = 0
+        """Handshakes with another peer incarnation than the one paired before (a
+        restarted peer, or on an unkeyed pair possibly someone else)."""
         self.servo_stalls: dict[str, Any] = {}
         """The servo's stalls as this process saw them (`Servo.stalls`)."""
         self.losses = PeerLosses()
@@ -236,13 +239,29 @@ class ServiceBase:
 
     def watch_peer(self, ep: Endpoint, servo: Any) -> None:
         """Follow the peer's liveliness token: `peer_left`, and the servo told (a dead peer's
-        silence is not rendered through). A token proves nothing here: its going only makes
-        this side fail safe sooner."""
+        silence is not rendered through). A token proves nothing: its going only makes this
+        side fail safe sooner. The peer's presence is its messages (with a key, each one
+        authenticated, a heartbeat at the loop's rate); so with a key a token's coming back
+        does not count the peer as back, its next accepted message does (an outsider's
+        token, declared after the real peer left, kept the render-through on)."""
         peer = "slave" if self.role == "master" else "master"
+        keyed = self.key is not None
 
         def on_token(sample) -> None:
-            self.peer_left = str(getattr(sample, "kind", "")).upper().endswith("DELETE")
-            servo.peer_gone(self.peer_left)
+            left = str(getattr(sample, "kind", "")).upper().endswith("DELETE")
+            if keyed and not left:
+                return
+            self.peer_left = left
+            servo.peer_gone(left)
+
+        def on_message(msg: Any, t_arrival: int) -> None:
+            if self.peer_left:
+                self.peer_left = False
+                servo.peer_gone(False)
+
+        if keyed:
+            self.inbox.listeners.append(on_message)
+            self._peer_msg_listener = on_message
 
         try:
             self._peer_token_sub = ep.session.liveliness().declare_subscriber(
@@ -257,6 +276,9 @@ class ServiceBase:
         sub = self.__dict__.pop("_peer_token_sub", None)
         if sub is not None:
             sub.undeclare()
+        f = self.__dict__.pop("_peer_msg_listener", None)
+        if f in self.inbox.listeners:
+            self.inbox.listeners.remove(f)
 
     def ended_by(self, stop: threading.Event) -> End:
         """Why the servo ended (its report), as the run's end."""
@@ -351,6 +373,7 @@ class ServiceBase:
             "stale": self.ctrl.rejected_stale,
             "pair_losses": self.losses.report(),
             "pairings": self.pairings,
+            "new_peers": self.new_peers,
             "servo_stalls": self.servo_stalls,
             "pairing": self.pairing_status(),
             "clock": dataclasses.asdict(self.clock.report(None if full else STATS_WINDOW)),
@@ -404,7 +427,8 @@ def final_line(summary: dict, end: End | None) -> str:
         f"servo stalls {own.get('count', 0)} (longest {own.get('longest_s', 0):g} s)",
         f"pair losses {losses.get('count', 0)} (longest {losses.get('longest_s', 0):g} s)",
         f"short silences {losses.get('blips', 0)}",
-        f"re-pairs {max(0, summary.get('pairings', 0) - 1)}",
+        f"re-pairs {max(0, summary.get('pairings', 0) - 1)}"
+        f" (with a new peer {summary.get('new_peers', 0)})",
         f"watchdog events {wd.get('events', 0)}",
         f"overruns {loop.get('overruns', 0)}",
     ]

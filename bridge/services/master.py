@@ -324,11 +324,16 @@ class MasterService(ServiceBase):
             raise TransportError(f"the slave on {ep.keys.root} refused to pair: {e}") from None
         if reply is None:
             return False
+        last = self.peer.peer_boot
         self.inbox.pair(reply.slave_boot, reply.next_seq)
         self.pairings += 1
         if self.servo is not None:
             self.servo.clear()
-        log.info("paired with slave %x", reply.slave_boot)
+        if last is not None and last != reply.slave_boot:
+            self.new_peers += 1
+            log.warning("re-paired with another slave (%x, was %x)", reply.slave_boot, last)
+        else:
+            log.info("paired with slave %x", reply.slave_boot)
         return True
 
     def _repair(self, ep: Endpoint, stop: threading.Event) -> None:

@@ -145,10 +145,27 @@ class SlaveService(ServiceBase):
         return self.ctrl.seq + 1
 
     def _on_paired(self, boot: int, next_seq: int) -> None:
+        last = self._master_boot
+        self._master_boot = boot
         self.inbox.pair(boot, next_seq)
         self.pairings += 1
+        if last is not None and boot != last:
+            self.new_peers += 1
+            log.warning(
+                "re-paired with another master (%x, was %x): the robot starts it as at a fresh "
+                "start (held, then free motion; force once its own model is built)%s",
+                boot,
+                last,
+                ""
+                if self.key is not None
+                else "; the pair is unauthenticated, and any session that reaches this "
+                "slave can pair like this once its master falls silent",
+            )
         if self.servo is not None:
             self.servo.clear()
+
+    _master_boot: int | None = None
+    """The incarnation of the master paired last (None: none yet)."""
 
     def _run(self, stop: threading.Event) -> dict:
         """The run with the loop in the servo process: start it (it opens the robot and the
