@@ -4,7 +4,12 @@ MCAP, as `ros2 bag record` does for ROS. Channels are marked direction "bus".
 The recorder sees what the node it is connected to routes to it: as a Zenoh client (the
 default of `ammt record`) of the slave's listening peer or of a router, both directions
 (m2s and s2m). As a peer on the slave's endpoint it got only the slave's s2m: a peer does
-not route between two other peers."""
+not route between two other peers.
+
+On a keyed pair every message carries a MAC: with the pair key (`key`) the recorder checks
+it and keeps the payload without it, as the services' own logs do, and a message whose MAC
+does not match is kept as rejected ("mac"); without the key, each is kept as rejected
+("undecodable"), and `Recording.hint` says to give the key."""
 
 from __future__ import annotations
 
@@ -17,7 +22,11 @@ from pathlib import Path
 from bridge.logs.session import WIRE_TOPICS, SessionLog
 from bridge.logs.writer import Recorder
 from bridge.net.transport import TransportConfig, open_session
+from bridge.wire.auth import Authenticator
 from bridge.wire.messages import WireError
+
+DIRECTION = {"/m2s/state": "m2s", "/s2m/state": "s2m", "/s2m/telemetry": "telemetry"}
+"""The MAC context of each wire topic (`bridge.wire.auth.DIRECTIONS`)."""
 
 
 def record(
@@ -28,9 +37,15 @@ def record(
     duration_s: float = 0.0,
     quiet: bool = False,
     topics: Collection[str] | None = None,
+    key: bytes | None = None,
+    rejected: dict[str, int] | None = None,
 ) -> dict:
     """Record until `stop` (or `duration_s`); `topics` (e.g. {"/s2m/state"}): only those,
-    else every key under ammt/<pair>/. Returns the message count per topic."""
+    else every key under ammt/<pair>/; `key`: the pair key of a keyed pair. Returns the
+    message count per topic; `rejected`, when given, is filled with the count of each
+    kind of message kept as rejected (not a wire message of its topic, or a MAC that does
+    not match)."""
+    auths = {t: Authenticator(key, pair, d) for t, d in DIRECTION.items()} if key else {}
     session = open_session(tc)  # first: a transport error leaves no half-written file
     rec = Recorder(out)
     rec.metadata(
@@ -41,12 +56,19 @@ def record(
             "mode": tc.mode,
             "connect": " ".join(tc.connect),
             "listen": " ".join(tc.listen),
+            "authenticated": str(key is not None).lower(),
         },
     )
     slog = SessionLog(rec, "bus")
     prefix = f"ammt/{pair}/"
     counts: dict[str, int] = {}
+    why: dict[str, int] = rejected if rejected is not None else {}
     lock = threading.Lock()
+
+    def reject(key_expr: str, now: int, data: bytes, kind: str) -> None:
+        with lock:
+            why[kind] = why.get(kind, 0) + 1
+        slog.rejected(key_expr, now, data, kind)
 
     def on_sample(sample) -> None:
         now = time.monotonic_ns()
@@ -59,12 +81,15 @@ def record(
             counts[topic] = counts.get(topic, 0) + 1
         cls = WIRE_TOPICS.get(topic)
         if cls is None:
-            slog.rejected(key, now, data, "unknown-key")
+            reject(key, now, data, "unknown-key")
             return
         try:
+            auth = auths.get(topic)
+            if auth is not None:
+                data = auth.verify(data)
             msg = cls.from_wire(data)
         except WireError as e:
-            slog.rejected(key, now, data, e.kind)
+            reject(key, now, data, e.kind)
             return
         slog.rec.write(slog.wire_channel(topic, "bus"), now, data, msg.t_send_ns, msg.seq)
 

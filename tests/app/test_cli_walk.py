@@ -371,7 +371,7 @@ def test_record_default_output_is_unique_and_printed(tmp, capsys, monkeypatch):
 
     seen: list = []
 
-    def fake_record(pair, out, tc, stop, duration_s=0.0, quiet=False, topics=None):
+    def fake_record(pair, out, tc, stop, duration_s=0.0, quiet=False, topics=None, **kw):
         seen.append((out, topics))
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_bytes(b"x")

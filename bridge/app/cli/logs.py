@@ -98,10 +98,19 @@ def cmd_record(args: argparse.Namespace) -> int:
                 f"choices: {' '.join(WIRE_TOPICS)}"
             )
     tc = tool_transport(args, args.pair)
+    key = None
+    if args.key:
+        from bridge.wire.auth import PairKeyError, load_key
+
+        try:
+            key = load_key(args.key)
+        except PairKeyError as e:
+            raise ConfigError(f"argument --key: {e}") from None
     stop = stop_on_signals()
     args.output = output_file(
         args.output, Path("runs") / f"record-{args.pair}-{stamp()}-{os.getpid()}.mcap"
     )
+    rejected: dict[str, int] = {}
     try:
         counts = record(
             args.pair,
@@ -110,6 +119,8 @@ def cmd_record(args: argparse.Namespace) -> int:
             stop,
             duration_s=args.duration or 0,
             topics=set(topics) if topics is not None else None,
+            key=key,
+            rejected=rejected,
         )
     except TransportError as e:
         print(f"ammt record: {e}", file=sys.stderr)
@@ -118,6 +129,18 @@ def cmd_record(args: argparse.Namespace) -> int:
         f"wrote {args.output}: "
         + (", ".join(f"{k} {v}" for k, v in counts.items()) or "no messages")
     )
+    if rejected.get("undecodable") and key is None:
+        print(
+            f"ammt record: {rejected['undecodable']} messages could not be decoded and are "
+            "kept as rejected: a keyed pair's carry a MAC; give the pair key with --key FILE",
+            file=sys.stderr,
+        )
+    elif rejected.get("mac"):
+        print(
+            f"ammt record: {rejected['mac']} messages carry a MAC that does not match this "
+            "key (another pair key, or forged): kept as rejected",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -458,6 +481,13 @@ def add_parsers(sub: Subparsers) -> None:
         "--duration",
         type=finite_float(0.0, MAX_SECONDS, of="seconds"),
         help="stop after this long, s (0 or none: until SIGINT)",
+    )
+    rc.add_argument(
+        "--key",
+        metavar="FILE",
+        help="the pair key file of a keyed pair (`ammt key -o FILE`): each message's MAC is "
+        "checked and the payload kept without it; without it a keyed pair's messages are "
+        "kept as rejected",
     )
     rc.set_defaults(func=cmd_record)
 
