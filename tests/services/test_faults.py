@@ -108,24 +108,33 @@ def test_forged_incarnations_and_replays_are_never_accepted(pair_factory):
 
 
 def test_a_second_master_is_refused_and_the_pair_carries_on(pair_factory, tmp_path):
-    pair = pair_factory(delay_ms=20.0, duration_s=14.0)
+    """The first master runs until the test stops it: on a loaded machine the second one
+    took 12 s to start, by when a first master that ended with its task had left the slave
+    free to pair (rightly)."""
+    held = tmp_path / "master.toml"
+    held.write_text("[master]\nstop_when_done = false\n")
+    pair = pair_factory(delay_ms=20.0, duration_s=120.0, extra_master=["-c", str(held)])
     pair.start_slave()
     pair.start_master()
-    pair.wait_master_state(lambda s: s["f_m"] > 1.0, 30, "contact")
+    first = pair.wait_master_state(lambda s: s["f_m"] > 1.0, 30, "contact")
     second = Pair(tmp_path / "second", duration_s=5.0)
     (tmp_path / "second").mkdir()
     second.port, second.pair, second.endpoint = pair.port, pair.pair, pair.endpoint
     second.start_master()
     try:
-        rc = second.wait_master(30)
+        rc = second.wait_master(60)
     finally:
         second.close()
     log = (tmp_path / "second" / "master.log").read_text()
     assert rc == 1, log
     assert "refused to pair" in log or "already running" in log, log
     assert "Traceback" not in log
-    m = run_to_end(pair)
-    assert m["stable"] and m["task_completed"]
+    assert pair.master is not None and pair.master.poll() is None  # the pair carries on
+    assert pair.status("slave")["pairing"]["peer"] == f"{first['boot']:x}"
+    assert pair.stop("master") == 0
+    assert pair.stop("slave") == 0
+    assert pair.summary("master")["metrics"]["stable"]
+    assert pair.summary("slave")["new_peers"] == 0
     assert slave_f_e(pair).max() < F_BOUND
 
 
@@ -208,6 +217,9 @@ def test_a_killed_master_is_replaced_without_restarting_the_slave(pair_factory):
     assert pair.wait_master(60) == 0
     assert pair.stop("slave") == 0
     assert slave_f_e(pair).max() < F_BOUND
+    s = pair.summary("slave")
+    assert s["new_peers"] == 1 and s["pairings"] >= 2, (s["new_peers"], s["pairings"])
+    assert "re-paired with another master" in (pair.tmp / "slave1.log").read_text()
 
 
 def test_forged_commands_to_a_slave_with_no_master_are_ignored(pair_factory):
