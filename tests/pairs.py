@@ -228,6 +228,16 @@ class Pair:
                 p.wait()
 
 
+def pair_params_digest() -> str:
+    """The parameter digest of the default [control] settings, the pair's: an outsider
+    needs no refusal to know it (the defaults are public)."""
+    from bridge.logs.session import jsonable
+    from bridge.net.pairing import status_digest
+    from bridge.services.config import SlaveServiceConfig
+
+    return status_digest(jsonable(SlaveServiceConfig().control))
+
+
 TOPOLOGIES = ("peer", "router")
 
 

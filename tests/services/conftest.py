@@ -10,8 +10,11 @@ from pairs import Pair
 def pair_factory(tmp_path):
     made: list[Pair] = []
 
-    def make(**kw) -> Pair:
-        p = Pair(tmp_path, **kw)
+    def make(tmp=None, **kw) -> Pair:
+        """A pair in `tmp` (default the test's tmp_path; a second pair needs its own)."""
+        if tmp is not None:
+            tmp.mkdir(parents=True, exist_ok=True)
+        p = Pair(tmp or tmp_path, **kw)
         made.append(p)
         return p
 

@@ -6,19 +6,23 @@ the key (the positive controls) work."""
 
 from __future__ import annotations
 
+import csv
 import json
 import re
+import statistics
 import subprocess
 import sys
 import time
 
 import pytest
-from pairs import Pair
+from pairs import Pair, pair_params_digest
 
+from bridge.logs.reader import read_log
 from bridge.net.pairing import PairReply, PairRequest, pair_key
 from bridge.net.transport import TransportConfig, open_session, query_control, query_json
-from bridge.wire.auth import generate_key, load_key
+from bridge.wire.auth import Authenticator, generate_key, load_key
 from bridge.wire.control import REFUSAL, ControlAuth
+from bridge.wire.messages import WireError
 
 pytestmark = pytest.mark.slow
 
@@ -29,16 +33,60 @@ def ammt(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+def slave_forces(pair: Pair) -> tuple[float, float]:
+    """The slave's measured force over its run: (the largest, the median while pressing
+    above 1 N), N."""
+    with open(pair.tmp / "slave1" / "series.csv") as fh:
+        f_e = [float(r["f_e"]) for r in csv.DictReader(fh)]
+    pressing = [f for f in f_e if f > 1.0]
+    assert len(pressing) > 1000, len(pressing)
+    return max(f_e), statistics.median(pressing)
+
+
 def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_path):
+    """Beside the attacked pair, the same pair unattacked (at the same time, under the
+    same load): the slave's measured force of the two differs by less than 0.5 N."""
     key = generate_key(tmp_path / "pair.key")
     pair: Pair = pair_factory(delay_ms=20.0, duration_s=16.0, key=key)
+    ref: Pair = pair_factory(tmp=tmp_path / "ref", delay_ms=20.0, duration_s=16.0, key=key)
     pair.start_slave()
+    ref.start_slave()
+    # a liveliness token of a master declared before the master starts, kept while it runs
+    # (a foreign token keeps no keyed service from starting: test below)
+    outsider_client = open_session(
+        TransportConfig(pair=pair.pair, mode="client", connect=(pair.endpoint,))
+    )
+    squat = outsider_client.liveliness().declare_token(f"ammt/{pair.pair}/master/alive")
     pair.start_master()
+    ref.start_master()
     st = pair.wait_master_state(lambda s: s["f_m"] > 2.0, 30, "contact")
-    boots = [st["boot"], pair.status("slave")["boot"]]
+    slave_st = pair.status("slave")
+    boots = [st["boot"], slave_st["boot"]]
+    seqs = [str(slave_st["sent_seq"]), str(st["sent_seq"])]
     secrets = [f"{b:x}" for b in boots] + [str(b) for b in boots]
     session = pair.open_session()  # the outsider's: no key
     root = f"ammt/{pair.pair}"
+    # a second token while it runs, and pair requests of wrong and right parameters: no
+    # valid reply (the refusals are sealed), nothing learnt, nothing changed
+    squat2 = session.liveliness().declare_token(f"ammt/{pair.pair}/slave/alive")
+    for params in ("0123456789abcdef", pair_params_digest()):
+        raw = list(
+            session.get(
+                pair_key(root), payload=PairRequest(7, "adaptive", params, 1).to_wire(), timeout=2
+            )
+        )
+        assert len(raw) == 1 and raw[0].ok is not None
+        data = raw[0].ok.payload.to_bytes()
+        with pytest.raises(WireError):
+            PairReply.from_wire(data)  # sealed: only a key holder reads it
+        assert not any(s.encode() in data for s in secrets), data
+        with pytest.raises(WireError):
+            Authenticator(load_key(key), pair.pair, "pair-reply").verify(data[:-1] + b"x")
+        reply = PairReply.from_wire(
+            Authenticator(load_key(key), pair.pair, "pair-reply").verify(data)
+        )
+        assert not reply.accepted and reply.slave_boot == 0 and reply.next_seq == 0, reply
+        assert "invalid request" in reply.reason, reply.reason
     answers = []
     for _ in range(20):  # 2 s of it, as the measured cut
         for role in ("master", "slave"):
@@ -53,7 +101,7 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
         assert not ok and key_expr is None, (key_expr, value)  # an error reply, nothing else
         assert value["error"] in (REFUSAL.format(purpose=p) for p in ("status", "link")), value
         text = json.dumps(value)
-        assert not any(s in text for s in secrets), text
+        assert not any(s in text for s in secrets + seqs), text
 
     # a captured sealed request, sent again, and one sealed with another key: refused too
     control = ControlAuth(load_key(key), pair.pair)
@@ -83,12 +131,23 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
         f"{root}/slave/status",
     ]
     assert pair.wait_master(60) == 0
+    assert ref.wait_master(60) == 0
+    squat.undeclare()
+    squat2.undeclare()
+    outsider_client.close()
     m = pair.summary("master")["metrics"]
     assert m["stable"] and m["task_completed"]
+    assert pair.summary("master")["new_peers"] == 0
     # the link never changed (the sealed request set what it was): no service logged a change
     for log in (pair.tmp / "master.log", pair.tmp / "slave1.log"):
         assert "link settings changed" not in log.read_text(), log
     assert pair.stop("slave") == 0
+    assert ref.stop("slave") == 0
+    s = pair.summary("slave")
+    assert s["new_peers"] == 0, s["new_peers"]
+    attacked, unattacked = slave_forces(pair), slave_forces(ref)
+    for a, b in zip(attacked, unattacked, strict=True):
+        assert abs(a - b) < 0.5, (attacked, unattacked)
 
 
 def test_ammt_status_and_link_take_the_key(pair_factory, tmp_path):
@@ -107,6 +166,19 @@ def test_ammt_status_and_link_take_the_key(pair_factory, tmp_path):
     wrong = ammt("link", "slave", "loss=1", *common, "--key", str(generate_key(tmp_path / "x")))
     assert wrong.returncode == 2 and "pair key" in wrong.stderr, wrong.stderr
     assert pair.query(f"ammt/{pair.pair}/slave/link")["loss"] == 0.0
+    # recording: with the key the payloads, checked; without it, kept as rejected, and why
+    rec = {}
+    for name, extra in (("keyed", ["--key", str(key)]), ("plain", [])):
+        out = tmp_path / f"{name}.mcap"
+        r = ammt("record", "-o", str(out), "--duration", "1.5", *common[:4], *extra)
+        assert r.returncode == 0, r.stderr
+        rec[name] = (read_log(out)[0], r.stderr)
+    msgs, err = rec["keyed"]
+    s2m = [m for m in msgs if m.topic == "/s2m/state"]
+    assert len(s2m) > 100 and "--key" not in err, (len(s2m), err)
+    msgs, err = rec["plain"]
+    assert not any(m.topic == "/s2m/state" for m in msgs)
+    assert "a keyed pair's carry a MAC; give the pair key with --key FILE" in err, err
     assert pair.stop("slave") == 0
 
 
