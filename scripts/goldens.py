@@ -75,6 +75,7 @@ def sim_summary(case: tuple, out_dir: Path, log: bool = False) -> dict:
         "--no-plot",
         "--out",
         str(out_dir),
+        "--force",  # one directory for every case
     ]
     if not log:
         argv.append("--no-log")

@@ -147,15 +147,15 @@ def test_user_environment_replaces_builtin():
 
 @pytest.mark.slow
 def test_bad_options_give_one_line_and_exit_2(tmp_path):
-    p = run_cli("sim", "--delay-ms", "-5", "--out", str(tmp_path))
+    p = run_cli("sim", "--delay-ms", "-5", "--out", str(tmp_path / "o"))
     assert p.returncode == 2
     assert "delay_ms" in p.stderr and "Traceback" not in p.stderr
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[control]\nf_sn = -1.0\n")
-    p = run_cli("sim", "-c", str(cfg), "--out", str(tmp_path))
+    p = run_cli("sim", "-c", str(cfg), "--out", str(tmp_path / "o"))
     assert p.returncode == 2 and "f_sn" in p.stderr and "Traceback" not in p.stderr
     cfg.write_text('[sim]\nschem = "adaptive"\n')
-    p = run_cli("sim", "-c", str(cfg), "--out", str(tmp_path))
+    p = run_cli("sim", "-c", str(cfg), "--out", str(tmp_path / "o"))
     assert p.returncode == 2 and "'schem'" in p.stderr and "allowed" in p.stderr
     p = run_cli("sim", "-c", str(tmp_path / "missing.toml"))
     assert p.returncode == 2 and "not found" in p.stderr

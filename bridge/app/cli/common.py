@@ -43,12 +43,51 @@ def make_unique_dir(base: Path) -> Path:
         return path
 
 
+def refuse_existing(given: str | os.PathLike[str], force: bool, directory: bool) -> None:
+    """The one rule for explicit outputs: a default path never overwrites anything (it is
+    made unique), and a path given with -o that is already there (a file; for a directory,
+    one that holds anything) is refused in one line, exit 2, unless --force."""
+    path = Path(given)
+    if directory:
+        if path.exists() and not path.is_dir():
+            raise ConfigError(f"-o {path}: is a file, not a directory")
+        if force or not path.is_dir() or not any(path.iterdir()):
+            return
+        raise ConfigError(
+            f"-o {path}: the directory exists and is not empty; pass --force to write into "
+            "it, or name a new one"
+        )
+    if path.is_dir():
+        raise ConfigError(f"-o {path}: is a directory, not a file")
+    if path.exists() and not force:
+        raise ConfigError(f"-o {path}: the file exists; pass --force to replace it")
+
+
 @contextlib.contextmanager
-def output_dir(kind: str, given: str | os.PathLike[str] | None) -> Iterator[Path]:
-    """The output directory of a run: `given` (-o/--output), else a fresh
-    runs/<kind>-<time>-<pid>[-n]; printed on stderr ("ammt: output in DIR"), also with
-    --json. When the run raises, a directory this made is removed again if the run left it
-    empty (`remove_if_empty`), so a failed run leaves no empty directories behind."""
+def written_then_renamed(final: Path) -> Iterator[Path]:
+    """The path to write `final` at: a hidden sibling, renamed onto `final` when the block
+    ends, removed when it raises (Ctrl-C too), so that a cut-off file never sits under the
+    final name (a cut-off MCAP does not open in Foxglove, and nothing says why)."""
+    tmp = final.with_name(f".{final.name}.part-{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, final)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+
+
+@contextlib.contextmanager
+def output_dir(
+    kind: str, given: str | os.PathLike[str] | None, force: bool = False
+) -> Iterator[Path]:
+    """The output directory of a run: `given` (-o/--output; see `refuse_existing`), else a
+    fresh runs/<kind>-<time>-<pid>[-n]; printed on stderr ("ammt: output in DIR"), also
+    with --json. When the run raises, a directory this made is removed again if the run
+    left it empty (`remove_if_empty`), so a failed run leaves no empty directories behind."""
+    if given:
+        refuse_existing(given, force, directory=True)
     path = Path(given) if given else default_out(kind)
     # the directories this makes (the run's, and its parents that are not there yet)
     made = [d for d in (path, *path.parents) if not d.exists()]
@@ -81,10 +120,13 @@ def unique_file(base: Path) -> Path:
         n += 1
 
 
-def output_file(given: str | os.PathLike[str] | None, default: Path) -> Path:
-    """The output file of a command: `given` (-o/--output), else `unique_file(default)`
-    (nothing is created here: whoever writes it makes its directory, so a command that
-    fails first leaves nothing behind); printed on stderr ("ammt: output in FILE")."""
+def output_file(given: str | os.PathLike[str] | None, default: Path, force: bool = False) -> Path:
+    """The output file of a command: `given` (-o/--output; see `refuse_existing`), else
+    `unique_file(default)` (nothing is created here: whoever writes it makes its directory,
+    so a command that fails first leaves nothing behind); printed on stderr ("ammt: output
+    in FILE")."""
+    if given:
+        refuse_existing(given, force, directory=False)
     path = Path(given) if given else unique_file(default)
     print(f"ammt: output in {path}", file=sys.stderr, flush=True)
     return path
@@ -141,16 +183,25 @@ def comma_list(values: list[str] | str | None) -> list[str] | None:
 MAX_JOBS = 1024
 
 
-def add_output_dir_arg(p: argparse.ArgumentParser, default: str) -> None:
-    """`-o/--output DIR` (alias `--out`, into `args.out`); `default` says what happens without."""
+def add_output_dir_arg(p: argparse.ArgumentParser, default: str, force: bool = True) -> None:
+    """`-o/--output DIR` (alias `--out`, into `args.out`); `default` says what happens
+    without; `force`: and `--force` (`refuse_existing`)."""
     p.add_argument(
         "-o",
         "--output",
         "--out",
         dest="out",
         metavar="DIR",
-        help=f"output directory (default {default}); --out is an alias",
+        help=f"output directory (default {default}); --out is an alias"
+        + ("; one that exists and is not empty is refused without --force" if force else ""),
     )
+    if force:
+        add_force_arg(p, "write into an -o directory that is not empty")
+
+
+def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:
+    """`--force`: what an explicit output that exists may then be (`refuse_existing`)."""
+    p.add_argument("--force", action="store_true", help=f"{what} (default: refuse it)")
 
 
 def add_jobs_arg(p: argparse.ArgumentParser) -> None:

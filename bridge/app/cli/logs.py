@@ -12,12 +12,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from bridge.app.cli.common import (
+    add_force_arg,
     add_zenoh_args,
     comma_list,
     finite_float,
     output_dir,
     output_file,
     stamp,
+    written_then_renamed,
 )
 from bridge.wire.config import ConfigError
 
@@ -50,11 +52,14 @@ def cmd_log(args: argparse.Namespace) -> int:
             )
         # the default: beside the input, named for it and the time, never an existing file
         args.output = output_file(
-            args.output, path.with_name(f"{path.stem}.{kind}-{stamp()}{path.suffix or '.mcap'}")
+            args.output,
+            path.with_name(f"{path.stem}.{kind}-{stamp()}{path.suffix or '.mcap'}"),
+            args.force,
         )
     if args.log_command == "recover":
         try:
-            r = logtools.recover(path, args.output, progress=True)
+            with written_then_renamed(Path(args.output)) as part:
+                r = logtools.recover(path, part, progress=True)
         except logtools.RecoverError as e:
             raise ConfigError(str(e)) from None
         notes = []
@@ -77,7 +82,8 @@ def cmd_log(args: argparse.Namespace) -> int:
         return 0 if d["complete"] else 3
     if args.format != "foxglove":  # argparse's choices keep this unreachable
         raise ConfigError(f"argument --format: unknown format {args.format!r}")
-    r = logtools.export_foxglove(path, args.output)
+    with written_then_renamed(Path(args.output)) as part:
+        r = logtools.export_foxglove(path, part)
     print(f"wrote {args.output}: " + ", ".join(f"{k} ({v})" for k, v in r["channels"].items()))
     return 0
 
@@ -108,7 +114,7 @@ def cmd_record(args: argparse.Namespace) -> int:
             raise ConfigError(f"argument --key: {e}") from None
     stop = stop_on_signals()
     args.output = output_file(
-        args.output, Path("runs") / f"record-{args.pair}-{stamp()}-{os.getpid()}.mcap"
+        args.output, Path("runs") / f"record-{args.pair}-{stamp()}-{os.getpid()}.mcap", args.force
     )
     rejected: dict[str, int] = {}
     try:
@@ -378,7 +384,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     except NotMcapError as e:
         raise ConfigError(str(e)) from None
     _report_needs_master_ticks(path)
-    with output_dir("report", args.output) as out:
+    with output_dir("report", args.output, args.force) as out:
         try:
             page = make_report(path, out)
         except ValueError as e:
@@ -447,6 +453,8 @@ def add_parsers(sub: Subparsers) -> None:
         help="the new MCAP file, not the input (default FILE's name with .foxglove-<date>-"
         "<time> beside it, printed on stderr)",
     )
+    for q in (r, e):
+        add_force_arg(q, "replace an -o file that exists")
     for q in (i, r, e):
         q.set_defaults(func=cmd_log)
 
@@ -489,6 +497,7 @@ def add_parsers(sub: Subparsers) -> None:
         "checked and the payload kept without it; without it a keyed pair's messages are "
         "kept as rejected",
     )
+    add_force_arg(rc, "replace an -o file that exists")
     rc.set_defaults(func=cmd_record)
 
     rp = sub.add_parser(
@@ -578,4 +587,5 @@ def add_parsers(sub: Subparsers) -> None:
         help="the directory to write (default a new runs/report-<date>-<time>-<pid>[-n], "
         "printed on stderr)",
     )
+    add_force_arg(rep, "write into an -o directory that is not empty")
     rep.set_defaults(func=cmd_report)

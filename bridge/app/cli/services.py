@@ -376,7 +376,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     else:
         check({})
     say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    with output_dir("demo", args.out) as out:
+    with output_dir("demo", args.out, args.force) as out:
         files = {}
         if args.config:
             with demo_role_configs(args.config, out) as files:
@@ -692,7 +692,9 @@ def _add_service_parser(sub: Subparsers, role: str) -> None:
             type=finite_float(of="seconds"),
             help="seconds to wait for the slave at start, 0 to 3600 (default 10)",
         )
-    add_output_dir_arg(p, "none; given, series.csv and summary.json are written there at exit")
+    add_output_dir_arg(
+        p, "none; given, series.csv and summary.json are written there at exit", force=False
+    )
     p.add_argument("--log", help=f"MCAP log of every exchange (default runs/{role}-<time>.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not record")
     p.add_argument(

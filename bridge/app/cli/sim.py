@@ -127,13 +127,13 @@ class _SimBar:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     cfg = sim_config(args, SIM_FLAGS)
-    if not args.json:
-        print(
-            f"simulating {cfg.scheme.value} / {cfg.task} / {cfg.env}, "
-            f"{cfg.delay_ms:g} ms one way, {cfg.duration_s:g} s, seed {cfg.seed} ...",
-            file=sys.stderr,
-        )
-    with output_dir("sim", args.out) as out:
+    with output_dir("sim", args.out, args.force) as out:
+        if not args.json:
+            print(
+                f"simulating {cfg.scheme.value} / {cfg.task} / {cfg.env}, "
+                f"{cfg.delay_ms:g} ms one way, {cfg.duration_s:g} s, seed {cfg.seed} ...",
+                file=sys.stderr,
+            )
         log_path = None if args.no_log else Path(args.log) if args.log else out / "run.mcap"
         # a bar of simulated seconds, on a terminal only and after 2 s (a short run shows none)
         bar = _SimBar(cfg.duration_s or 0.0, enabled=sys.stderr.isatty())
@@ -218,7 +218,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if names == []:
         raise ConfigError("argument --schemes: no scheme given")
     sweeps = _sweeps(args.sweep or [], base)
-    with output_dir("contact", args.out) as out:
+    with output_dir("contact", args.out, args.force) as out:
         rows = run_contact(
             out,
             base,

@@ -132,12 +132,12 @@ def cmd_force_task(args: argparse.Namespace) -> int:
 
     cfg = force_task_config(args)
     n = cfg.subjects * len(cfg.delays_ms) * len(cfg.schemes)
-    print(
-        f"force task: {cfg.subjects} subjects x {len(cfg.delays_ms)} delays x "
-        f"{len(cfg.schemes)} schemes = {n} runs, slave {cfg.slave}, operator {cfg.operator}",
-        file=sys.stderr,
-    )
-    with output_dir("force-task", args.out) as out:
+    with output_dir("force-task", args.out, args.force) as out:
+        print(
+            f"force task: {cfg.subjects} subjects x {len(cfg.delays_ms)} delays x "
+            f"{len(cfg.schemes)} schemes = {n} runs, slave {cfg.slave}, operator {cfg.operator}",
+            file=sys.stderr,
+        )
         res = run_force_task(
             cfg,
             out,

@@ -55,7 +55,7 @@ def cmd_jnd(args: argparse.Namespace) -> int:
 
     # --fmu-rate's range is ControlParams's: the error names the flag that broke it
     cfg = check_flags(load, args, {"fmu_rate": "--fmu-rate"})
-    with output_dir("jnd", args.out) as out:
+    with output_dir("jnd", args.out, args.force) as out:
         run_experiment(cfg, out)
     print((out / "results.md").read_text())
     print(f"wrote {out}/results.md, results.json", file=sys.stderr)
