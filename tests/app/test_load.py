@@ -259,9 +259,10 @@ def test_bad_input_is_one_line_and_exit_2(argv, named, tmp_path, capsys, monkeyp
     lines = err.strip().splitlines()
     assert rc == 2, err
     assert named in lines[-1] and "Traceback" not in err, err
-    if "usage:" in err:  # argparse's: the usage, then one line
-        assert lines[-1].startswith("ammt load: error:"), err
-    else:
-        assert len(lines) == 1 and lines[0].startswith("ammt: "), err
+    if "usage:" in err:  # a missing option: argparse's usage shows what to give
+        assert not argv and lines[-1].startswith("ammt load: error: the following"), err
+    else:  # a bad value: one line, argparse's or ours
+        assert len(lines) == 1, err
+        assert lines[0].startswith(("ammt load: error: argument", "ammt: ")), err
     assert list(tmp_path.iterdir()) == []
     assert [signal.getsignal(s) for s in SIGNALS] == before  # given back

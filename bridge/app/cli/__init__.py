@@ -9,7 +9,9 @@ quick): `sim` (sim, experiment), `services` (master, slave, status, link, standi
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
+from typing import NoReturn
 
 from bridge import __version__
 from bridge.app.cli import devices, logs, services, sim
@@ -37,8 +39,20 @@ __all__ = [
 ]
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse's parser whose error about an option's value is one line, naming the flag
+    and where its help is (argparse prints the whole usage first: 7-9 lines for a bad
+    number); other errors (an unknown option, a missing argument) keep the usage, which
+    shows the right spelling. Every subcommand's parser is one of these."""
+
+    def error(self, message: str) -> NoReturn:
+        if message.startswith("argument ") and ": " in message:
+            self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        super().error(message)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p: argparse.ArgumentParser = Parser(
         prog="ammt",
         description="Adaptive model-mediated teleoperation (Kim & Lee, IEEE Access 2021): "
         "master and slave services over Zenoh, a netem-like link shim, MCAP "
@@ -63,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     from bridge.app.cli import load  # ammt load
 
     load.add_parsers(sub)
+    from bridge.app.cli.examples import add_examples
+
+    add_examples(p)
     return p
 
 
@@ -100,6 +117,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+OS_ERROR_HINTS = {
+    errno.EACCES: "choose a folder you may write to (-o), or change its permissions",
+    errno.EPERM: "choose a folder you may write to (-o), or change its permissions",
+    errno.EROFS: "the file system is read-only: choose another folder (-o)",
+    errno.ENOSPC: "the disk is full: free some space or choose another disk (-o)",
+    errno.ENOENT: "check the path",
+    errno.EADDRINUSE: "another process has that port: choose another endpoint",
+}
+
+
+def os_error_line(e: OSError) -> str:
+    """An OSError in words: the path (or paths), what went wrong, what to do."""
+    what = (e.strerror or str(e)).lower()
+    where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
+    hint = OS_ERROR_HINTS.get(e.errno or 0)
+    return (f"{where}: " if where else "") + what + (f" ({hint})" if hint else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
@@ -108,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ammt: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a path that cannot be written, a port in use, ...
-        print(f"ammt: {e}", file=sys.stderr)
+        print(f"ammt: {os_error_line(e)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("ammt: interrupted", file=sys.stderr)

@@ -46,5 +46,5 @@ def add_parsers(sub: Subparsers) -> None:
         "status) or one line on what is wrong. Exit 0 when all "
         "are fine, 1 otherwise.",
     )
-    dc.add_argument("-c", "--config", required=True)
+    dc.add_argument("-c", "--config", required=True, help="the TOML config whose devices to check")
     dc.set_defaults(func=cmd_devices)

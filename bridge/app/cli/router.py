@@ -143,5 +143,5 @@ def add_parsers(sub: Subparsers) -> None:
     )
     p.add_argument("--name", help="the router's name in its status key (default: its Zenoh id)")
     add_security_args(p)
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG (default INFO)")
     p.set_defaults(func=cmd_router)

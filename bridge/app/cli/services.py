@@ -709,7 +709,7 @@ def _add_service_parser(sub: Subparsers, role: str) -> None:
         help="allow real drivers, and endpoints off this host, without a pair key or TLS "
         "(no authentication)",
     )
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG (default INFO)")
     p.set_defaults(func=cmd_service)
 
 
@@ -757,12 +757,17 @@ def _add_query_parsers(sub: Subparsers) -> None:
         )
         if name == "link":
             q.add_argument("role", choices=[*ALL_ROLES, *WILDCARDS], help=roles_help)
-            q.add_argument("settings", nargs="*", metavar="KEY=VALUE")
+            q.add_argument(
+                "settings",
+                nargs="*",
+                metavar="KEY=VALUE",
+                help="link settings to change (delay_ms=100 loss=0.01 ...); none: print them",
+            )
         else:
             q.add_argument(
                 "role", choices=[*ALL_ROLES, *WILDCARDS, "router"], help=roles_help + ", router"
             )
-        q.add_argument("--pair", default="demo")
+        q.add_argument("--pair", default="demo", help="the pair to ask (default demo)")
         q.add_argument(
             "--connect",
             action="append",
@@ -802,7 +807,7 @@ def add_parsers(sub: Subparsers) -> None:
         "master and slave the same file ([pairing] key_file or --key): every message then "
         "carries an HMAC-SHA256 MAC and unauthenticated ones are dropped.",
     )
-    k.add_argument("-o", "--output", required=True, metavar="FILE")
+    k.add_argument("-o", "--output", required=True, metavar="FILE", help="the key file to write")
     k.add_argument("--force", action="store_true", help="replace an existing file")
     k.set_defaults(func=cmd_key)
 
@@ -820,8 +825,14 @@ def add_demo_parsers(sub: Subparsers) -> None:
         "[sim]. Runs until SIGINT.",
     )
     si.add_argument("-c", "--config", required=True, help="the slave's TOML config")
-    si.add_argument("--env", choices=list(ENVIRONMENTS))
-    si.add_argument("--task", choices=list(TASKS))
+    si.add_argument(
+        "--env",
+        choices=list(ENVIRONMENTS),
+        help="the simulated object (default: the config's [sim])",
+    )
+    si.add_argument(
+        "--task", choices=list(TASKS), help="the task (default: the config's [sim], else press)"
+    )
     si.add_argument("--seed", type=integer(), help="the simulated object's noise, >= 0")
     si.set_defaults(func=cmd_standins)
 
