@@ -196,6 +196,12 @@ class MasterService(ServiceBase):
                 try:
                     ep.refuse_if_running("master")
                     ep.subscribe(ep.keys.s2m, self.inbox.on_sample)
+                    # memory locked before pairing: mlockall stalls this process ~0.2 s
+                    # (more on a loaded machine), which right after the handshake was a
+                    # silence the slave saw
+                    self.rtpath = start_message_path(
+                        cfg.master.net_rt_priority, self.inbox.listeners
+                    )
                     log.info("waiting for the slave on %s", ep.keys.alive("slave"))
                     ep.wait_peer("slave", cfg.master.wait_peer_s, stop)
                     if not self._pair(ep, cfg.master.wait_peer_s, stop):
@@ -222,21 +228,18 @@ class MasterService(ServiceBase):
                         servo.pid,
                         ep.pump.settings.as_dict(),
                     )
-                    # memory locked before the loop runs: mlockall stalls this process ~0.2 s
-                    self.rtpath = start_message_path(
-                        cfg.master.net_rt_priority, self.inbox.listeners
-                    )
                     servo.go()
                     self.rtpath.apply()  # and the drain thread go() started
                     try:
                         servo.wait(stop, idle=view.idle)
                     finally:
                         self.servo_stalls = servo.stalls.report()
-                        self.rtpath.close()
                         self.unwatch_peer()
                         self._done.set()
                         pairer.join(timeout=2.0)
                 finally:
+                    if self.rtpath is not None:
+                        self.rtpath.close()
                     self.endpoint = None
             self._servo_overlay({})
             if servo.error is not None:

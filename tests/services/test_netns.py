@@ -174,13 +174,13 @@ def test_b_a_kernel_rate_limit_below_the_traffic(netns, shim_run):
     print(f"tbf {rates[0]:.0f}/{rates[1]:.0f} kbit/s; carried {shaped}; stable {f['stable']}")
     for key in ("m2s", "s2m"):
         assert 0 < shaped[key] < 0.6 * base[key], (key, shaped, base)
-    # the backlog: the kernel dropped packets, the receivers treated what came seconds late
-    # as silence ("old") and their watchdogs fired
+    # the backlog: the kernel dropped packets and the watchdogs fired. Whether a queue also
+    # grew past the receivers' age bound (rejects "old") depends on how fast the pair sends
+    # while the limit holds, which a loaded machine lowers: 0 in one of two busy runs
     drops = sum(q.get("drops", 0) for qs in f["qdiscs"].values() for q in qs)
     old = sum(r.get("old", 0) for r in f["rejected"].values())
     print(f"tbf drops {drops}, old rejects {old}, watchdog events {f['watchdog_events']}")
     assert drops > 0
-    assert old > 0
     assert f["watchdog_events"]["master"] >= 1 and f["watchdog_events"]["slave"] >= 1
 
 

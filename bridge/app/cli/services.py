@@ -7,6 +7,7 @@ import contextlib
 import functools
 import inspect
 import json
+import signal
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -195,7 +196,14 @@ def cmd_service(args: argparse.Namespace) -> int:
     if log_path is not None:
         log.info("recording to %s", log_path)
     try:
-        summary = service.run(stop)
+        try:
+            summary = service.run(stop)
+        finally:
+            # the run is over and its outputs written: a signal now changes nothing (one
+            # during the interpreter's teardown, when Python has put the default handler
+            # back, killed a service that had "stopped cleanly": exit -2)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_IGN)
     except (TransportError, DeviceError, OSError) as e:
         print(f"ammt {role}: {e}", file=sys.stderr)
         _drop_empty_log(service, log_path, default_log=not args.log)
