@@ -22,8 +22,9 @@ from the incarnation it paired with (`PeerFilter`):
   master re-pairs after every silence) keeps it, so a queue that built up during an outage
   cannot become the new reference.
 
-The slave refuses a new master while its paired master is alive (messages accepted within
-the watchdog's timeout); once that master is gone, a new handshake replaces it. The master
+The slave refuses a new master while its paired master is alive (heard within a pair
+loss, `PAIR_LOSS_NS`); once that master is gone, a new handshake replaces it, and the new
+master gets the robot as at a fresh start (`bridge.control.slave`). The master
 re-pairs when its slave falls silent (a restarted slave is a new incarnation). With a pair
 key, requests and replies carry a MAC of their own direction (`bridge.wire.auth`).
 """
