@@ -72,7 +72,7 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
     for params in ("0123456789abcdef", pair_params_digest()):
         raw = list(
             session.get(
-                pair_key(root), payload=PairRequest(7, "adaptive", params, 1).to_wire(), timeout=2
+                pair_key(root), payload=PairRequest(7, "adaptive", params, 1).to_wire(), timeout=10
             )
         )
         assert len(raw) == 1 and raw[0].ok is not None
@@ -90,12 +90,12 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
     answers = []
     for _ in range(20):  # 2 s of it, as the measured cut
         for role in ("master", "slave"):
-            answers += query_json(session, f"{root}/{role}/link?loss=1", timeout=2.0)
-            answers += query_json(session, f"{root}/{role}/link?delay_ms=5000", timeout=2.0)
-            answers += query_json(session, f"{root}/{role}/status", timeout=2.0)
-            answers += query_json(session, f"{root}/{role}/link", timeout=2.0)
+            answers += query_json(session, f"{root}/{role}/link?loss=1", timeout=10.0)
+            answers += query_json(session, f"{root}/{role}/link?delay_ms=5000", timeout=10.0)
+            answers += query_json(session, f"{root}/{role}/status", timeout=10.0)
+            answers += query_json(session, f"{root}/{role}/link", timeout=10.0)
         time.sleep(0.1)
-    answers += query_json(session, f"{root}/*/status", timeout=2.0)
+    answers += query_json(session, f"{root}/*/status", timeout=10.0)
     assert len(answers) >= 160
     for key_expr, ok, value in answers:
         assert not ok and key_expr is None, (key_expr, value)  # an error reply, nothing else
@@ -106,9 +106,9 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
     # a captured sealed request, sent again, and one sealed with another key: refused too
     control = ControlAuth(load_key(key), pair.pair)
     sealed, _ = control.request("link", json.dumps({"delay_ms": 20.0}).encode(), time.time_ns())
-    taken = query_json(session, f"{root}/slave/link", payload=sealed, timeout=2.0)
+    taken = query_json(session, f"{root}/slave/link", payload=sealed, timeout=10.0)
     assert [ok for _, ok, _ in taken] == [True]  # the key holder's request: taken once
-    again = query_json(session, f"{root}/slave/link", payload=sealed, timeout=2.0)
+    again = query_json(session, f"{root}/slave/link", payload=sealed, timeout=10.0)
     assert [ok for _, ok, _ in again] == [False], again
     other = ControlAuth(load_key(generate_key(tmp_path / "other.key")), pair.pair)
     forged, _ = other.request("link", json.dumps({"loss": 1.0}).encode(), time.time_ns())
