@@ -146,6 +146,7 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
     s = pair.summary("slave")
     assert s["new_peers"] == 0, s["new_peers"]
     attacked, unattacked = slave_forces(pair), slave_forces(ref)
+    print(f"slave force (max, median pressing), N: attacked {attacked}, unattacked {unattacked}")
     for a, b in zip(attacked, unattacked, strict=True):
         assert abs(a - b) < 0.5, (attacked, unattacked)
 

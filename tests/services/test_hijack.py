@@ -153,6 +153,7 @@ def test_link_cut_then_pair_request(pair_factory, tmp_path, keyed, topology):
     modes = {s["mode"] for s in seen}
     assert modes == {"HOLD_RELEASE"}, modes  # held where it was, not force control
     f_max = max(s["f_e"] for s in seen)
+    print(f"held at {f_before:.3f} N; under the outsider's commands at most {f_max:.3f} N")
     assert f_max < f_before + 0.5, (f_before, f_max)  # measured before: 7 N
     assert seen[-1]["new_peers"] == 1 and seen[-1]["pairings"] >= 2
     pair.stop("master")
