@@ -192,19 +192,17 @@ class SlaveController:
         self.rejected_stale = 0
         self.new_masters = 0
         """Times another master incarnation than the last one was taken (a fresh start)."""
-        self._start_over = False
 
-    def _receive(self, msg: MasterToSlave | None) -> None:
+    def _receive(self, msg: MasterToSlave | None) -> bool:
+        """Take `msg` unless it is stale; True when it is another master incarnation's."""
         if msg is None:
-            return
+            return False
         old = self.master
-        if old is not None:
-            if msg.boot == old.boot and msg.seq <= old.seq:
-                self.rejected_stale += 1
-                return
-            if msg.boot != old.boot:
-                self._start_over = True
+        if old is not None and msg.boot == old.boot and msg.seq <= old.seq:
+            self.rejected_stale += 1
+            return False
         self.master = msg
+        return old is not None and msg.boot != old.boot
 
     def _fresh_start(self, p_s: Vec3) -> None:
         """Another master incarnation: forget the old master's contact (see the module's
@@ -276,13 +274,12 @@ class SlaveController:
                     self.workspace.reset(p_s)
             dt = self.dt
         self.t_last_ns = t_ns
-        self._receive(msg)
+        another = self._receive(msg)
         self.p_s, self.f_e = p_s, f_e
         self.fresh = fresh
         x_s = self._along(p_s)
         master = self.master
-        if self._start_over:
-            self._start_over = False
+        if another:
             self._fresh_start(p_s)
         if self._resume:
             self._resume = False

@@ -19,14 +19,11 @@ import time
 from collections.abc import Collection
 from pathlib import Path
 
-from bridge.logs.session import WIRE_TOPICS, SessionLog
+from bridge.logs.session import MAC_DIRECTION, WIRE_TOPICS, SessionLog
 from bridge.logs.writer import Recorder
 from bridge.net.transport import TransportConfig, open_session
 from bridge.wire.auth import Authenticator
 from bridge.wire.messages import WireError
-
-DIRECTION = {"/m2s/state": "m2s", "/s2m/state": "s2m", "/s2m/telemetry": "telemetry"}
-"""The MAC context of each wire topic (`bridge.wire.auth.DIRECTIONS`)."""
 
 
 def record(
@@ -45,7 +42,7 @@ def record(
     message count per topic; `rejected`, when given, is filled with the count of each
     kind of message kept as rejected (not a wire message of its topic, or a MAC that does
     not match)."""
-    auths = {t: Authenticator(key, pair, d) for t, d in DIRECTION.items()} if key else {}
+    auths = {t: Authenticator(key, pair, d) for t, d in MAC_DIRECTION.items()} if key else {}
     session = open_session(tc)  # first: a transport error leaves no half-written file
     rec = Recorder(out)
     rec.metadata(

@@ -27,7 +27,7 @@ from collections.abc import Callable
 from typing import Any
 
 from bridge.logs.reader import LogMessage
-from bridge.logs.session import KEY_SUFFIX, WIRE_TOPICS
+from bridge.logs.session import KEY_SUFFIX, MAC_DIRECTION, WIRE_TOPICS
 from bridge.wire.clock import monotonic_ns
 
 
@@ -150,8 +150,8 @@ class AsSlave:
         self.paired = threading.Event()
         self.masters: list[int] = []
         self._auth = {
-            "/s2m/state": Authenticator(key, pair, "s2m") if key else None,
-            "/s2m/telemetry": Authenticator(key, pair, "telemetry") if key else None,
+            t: Authenticator(key, pair, MAC_DIRECTION[t]) if key else None
+            for t in ("/s2m/state", "/s2m/telemetry")
         }
         keys = Keys(pair)
         self.token = session.liveliness().declare_token(keys.alive("slave"))

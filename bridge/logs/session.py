@@ -50,6 +50,8 @@ KEY_SUFFIX = {
     "/s2m/state": "s2m/state",
     "/s2m/telemetry": "s2m/telemetry",
 }
+MAC_DIRECTION = {"/m2s/state": "m2s", "/s2m/state": "s2m", "/s2m/telemetry": "telemetry"}
+"""The MAC context of each wire topic (`bridge.wire.auth.DIRECTIONS`)."""
 
 
 def record_fields(cls: type) -> tuple[tuple[str, str], ...]:

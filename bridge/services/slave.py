@@ -145,8 +145,7 @@ class SlaveService(ServiceBase):
         return self.ctrl.seq + 1
 
     def _on_paired(self, boot: int, next_seq: int) -> None:
-        last = self._master_boot
-        self._master_boot = boot
+        last = self.peer.peer_boot
         self.inbox.pair(boot, next_seq)
         self.pairings += 1
         if last is not None and boot != last:
@@ -163,9 +162,6 @@ class SlaveService(ServiceBase):
             )
         if self.servo is not None:
             self.servo.clear()
-
-    _master_boot: int | None = None
-    """The incarnation of the master paired last (None: none yet)."""
 
     def _run(self, stop: threading.Event) -> dict:
         """The run with the loop in the servo process: start it (it opens the robot and the

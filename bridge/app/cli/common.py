@@ -132,6 +132,20 @@ def output_file(given: str | os.PathLike[str] | None, default: Path, force: bool
     return path
 
 
+def tool_key(args: argparse.Namespace) -> bytes | None:
+    """The pair key a tool's `--key FILE` names (None without it); a file that cannot be
+    used is a `ConfigError` naming the flag."""
+    path = getattr(args, "key", None)
+    if not path:
+        return None
+    from bridge.wire.auth import PairKeyError, load_key
+
+    try:
+        return load_key(path)
+    except PairKeyError as e:
+        raise ConfigError(f"argument --key: {e}") from None
+
+
 def stamp() -> str:
     """The time part of default output names: <date>-<time>, local time."""
     return time.strftime("%Y%m%d-%H%M%S")

@@ -19,6 +19,7 @@ from bridge.app.cli.common import (
     output_dir,
     output_file,
     stamp,
+    tool_key,
     written_then_renamed,
 )
 from bridge.wire.config import ConfigError
@@ -104,14 +105,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                 f"choices: {' '.join(WIRE_TOPICS)}"
             )
     tc = tool_transport(args, args.pair)
-    key = None
-    if args.key:
-        from bridge.wire.auth import PairKeyError, load_key
-
-        try:
-            key = load_key(args.key)
-        except PairKeyError as e:
-            raise ConfigError(f"argument --key: {e}") from None
+    key = tool_key(args)
     stop = stop_on_signals()
     args.output = output_file(
         args.output, Path("runs") / f"record-{args.pair}-{stamp()}-{os.getpid()}.mcap", args.force
@@ -181,16 +175,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if not args.rate > 0:
         raise ConfigError(f"argument -r/--rate: must be > 0, got {args.rate}")
-    key = None
-    if args.key:
-        if not args.as_slave:
-            raise ConfigError("argument --key: only with --as-slave (the replay then signs)")
-        from bridge.wire.auth import PairKeyError, load_key
-
-        try:
-            key = load_key(args.key)
-        except PairKeyError as e:
-            raise ConfigError(f"argument --key: {e}") from None
+    if args.key and not args.as_slave:
+        raise ConfigError("argument --key: only with --as-slave (the replay then signs)")
+    key = tool_key(args)
     try:
         msgs, meta, complete = read_log(path)
     except ValueError as e:

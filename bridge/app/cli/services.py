@@ -23,6 +23,7 @@ from bridge.app.cli.common import (
     output_dir,
     remove_if_empty,
     security_overrides,
+    tool_key,
     typed_flag,
 )
 from bridge.control.params import Scheme
@@ -461,17 +462,12 @@ def cmd_query(args: argparse.Namespace) -> int:
         query_control,
         query_json,
     )
-    from bridge.wire.auth import PairKeyError, load_key
     from bridge.wire.control import ControlAuth
 
     what = "status" if args.command == "status" else "link"
     tc = tool_transport(args, args.pair)
-    control = None
-    if getattr(args, "key", None):
-        try:
-            control = ControlAuth(load_key(args.key), args.pair)
-        except PairKeyError as e:
-            raise ConfigError(str(e)) from None
+    secret = tool_key(args)
+    control = None if secret is None else ControlAuth(secret, args.pair)
     params = ""
     if what == "link" and args.settings:
         try:
