@@ -3,7 +3,8 @@ re-simulation, is `bridge.logs.resim`).
 
 Republishing takes the wire channels a process *sent* (direction tx) or saw on the bus
 (`ammt record`), and puts each message on ammt/<pair>/<key> at its recorded log_time
-(scaled by --rate), sleeping and then spinning for sub-millisecond timing. `ammt replay`
+(scaled by --rate), sleeping with the timer slack at its least and spinning only the
+last `SPIN_NS` for sub-millisecond timing. `ammt replay`
 publishes as a Zenoh client of the slave's endpoint or a router's (its default), which
 routes the messages to every subscriber it knows, through other routers too.
 
@@ -62,6 +63,24 @@ def select(
     return wire
 
 
+SPIN_NS = 50_000
+"""How long before a message's time the replayer stops sleeping and spins. Short: beside
+busy processes the scheduler preempts a process that spins (0.3 ms of spin per 1.1 ms gap
+sent every other message late, in pairs), and with the timer slack at 1 ns a sleep ends
+within tens of microseconds of its time on Linux."""
+
+
+def least_timer_slack() -> None:
+    """Ask Linux to end this thread's sleeps on time (PR_SET_TIMERSLACK, 1 ns) instead of
+    up to 50 us late; a no-op where there is no prctl."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1)
+    except (OSError, AttributeError):
+        pass
+
+
 def republish(
     session,
     msgs: list[LogMessage],
@@ -89,6 +108,7 @@ def republish(
             key = f"ammt/{pair}/{KEY_SUFFIX[m.topic]}"
             pubs[m.topic] = control_publisher(session, key, lossless=lossless)
     sent = 0
+    least_timer_slack()
     try:
         while True:
             t_log0 = msgs[0].log_time
@@ -97,7 +117,7 @@ def republish(
                 if stop is not None and stop.is_set():
                     return sent
                 due = t_wall0 + int((m.log_time - t_log0) / rate)
-                sleep_ns = due - time.monotonic_ns() - 300_000
+                sleep_ns = due - time.monotonic_ns() - SPIN_NS
                 if sleep_ns > 0:
                     time.sleep(sleep_ns * 1e-9)
                 while time.monotonic_ns() < due:
