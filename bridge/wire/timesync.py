@@ -167,9 +167,12 @@ class ClockSync:
         t_ref = int(t[-1])
         rtt_min = min(b[3] for b in bins) * 1e-6
         if len(bins) >= 3 and t[-1] - t[0] >= 2 * BIN_NS:
-            slope, at_ref = np.polyfit(t - t_ref, off, 1)
-            return ClockEstimate(float(at_ref), float(slope * 1e6), t_ref, n, rtt_min)
-        # too short for a drift: the median of what there is
+            x = (t - t_ref).astype(float)
+            slope, at_ref = np.polyfit(x, off, 1)
+            if _significant(x, off, slope, at_ref):
+                return ClockEstimate(float(at_ref), float(slope * 1e6), t_ref, n, rtt_min)
+        # too short for a drift, or a drift the bins cannot tell from none (beside busy
+        # processes one machine's own clock came out at 203 ppm over 12 s): the median
         return ClockEstimate(float(np.median(off)), 0.0, t_ref, n, rtt_min)
 
     def report(self, window: int | None = 2000) -> ClockReport:
@@ -222,6 +225,21 @@ class ClockReport:
 
 def _r(v: float | np.floating) -> float:
     return round(float(v), 4)
+
+
+DRIFT_T = 2.0
+"""A drift is fitted only when its slope is at least this many standard errors from 0."""
+
+
+def _significant(x: np.ndarray, y: np.ndarray, slope: float, intercept: float) -> bool:
+    """Whether the least-squares slope of y on x is `DRIFT_T` standard errors from zero."""
+    resid = y - (slope * x + intercept)
+    sxx = float(np.sum((x - x.mean()) ** 2))
+    dof = len(x) - 2
+    if sxx <= 0 or dof <= 0:
+        return False
+    se = float(np.sqrt(float(np.sum(resid * resid)) / dof / sxx))
+    return abs(slope) >= DRIFT_T * se
 
 
 def _bin(a: np.ndarray) -> tuple[float, float, int, int]:
