@@ -47,8 +47,13 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
     """Beside the attacked pair, the same pair unattacked (at the same time, under the
     same load): the slave's measured force of the two differs by less than 0.5 N."""
     key = generate_key(tmp_path / "pair.key")
-    pair: Pair = pair_factory(delay_ms=20.0, duration_s=16.0, key=key)
-    ref: Pair = pair_factory(tmp=tmp_path / "ref", delay_ms=20.0, duration_s=16.0, key=key)
+    # the masters run on after the operator is done: beside two busy processes the 160
+    # queries below took longer than the press task's 10 s from contact to its end
+    cfg = tmp_path / "master.toml"
+    cfg.write_text("[master]\nstop_when_done = false\n")
+    run = dict(delay_ms=20.0, duration_s=30.0, key=key, extra_master=["--config", str(cfg)])
+    pair: Pair = pair_factory(**run)
+    ref: Pair = pair_factory(tmp=tmp_path / "ref", **run)
     pair.start_slave()
     ref.start_slave()
     # a liveliness token of a master declared before the master starts, kept while it runs
@@ -130,8 +135,8 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
         f"{root}/master/status",
         f"{root}/slave/status",
     ]
-    assert pair.wait_master(60) == 0
-    assert ref.wait_master(60) == 0
+    assert pair.wait_master(90) == 0
+    assert ref.wait_master(90) == 0
     squat.undeclare()
     squat2.undeclare()
     outsider_client.close()
