@@ -73,11 +73,16 @@ class Metrics:
     window_s: float
 
     def as_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        for k, v in d.items():
-            if isinstance(v, float):
-                d[k] = round(v, 9) if math.isfinite(v) else None
-        return d
+        return _rounded(self)
+
+
+def _rounded(m: Any) -> dict[str, Any]:
+    """A metrics dataclass as a dict, floats to 9 decimals, non-finite ones as None."""
+    d = asdict(m)
+    for k, v in d.items():
+        if isinstance(v, float):
+            d[k] = round(v, 9) if math.isfinite(v) else None
+    return d
 
 
 def e_em(f_e: np.ndarray, f_m: np.ndarray) -> float:
@@ -110,6 +115,29 @@ def contact_losses(f_e: np.ndarray, f_sn: float) -> int:
     return int(np.count_nonzero(c[:-1] & ~c[1:]))
 
 
+def longest_stretch(mask: np.ndarray) -> slice | None:
+    """The longest run of consecutive True in `mask` (the first of equal ones); None when
+    there is none."""
+    idx = np.flatnonzero(mask)
+    if not len(idx):
+        return None
+    breaks = np.flatnonzero(np.diff(idx) > 1)
+    starts = np.r_[idx[0], idx[breaks + 1]]
+    ends = np.r_[idx[breaks], idx[-1]]
+    j = int(np.argmax(ends - starts))
+    return slice(int(starts[j]), int(ends[j]) + 1)
+
+
+def _stretch_oscillation(
+    f_e: np.ndarray, mask: np.ndarray, f_sn: float, dt: float
+) -> tuple[float, int]:
+    """Oscillation RMS and contact losses of f_e over the longest stretch of `mask`."""
+    part = longest_stretch(mask)
+    if part is None:
+        return 0.0, 0
+    return oscillation_rms(f_e[part], dt), contact_losses(f_e[part], f_sn)
+
+
 def compute_metrics(
     series: dict[str, np.ndarray],
     jumps: np.ndarray,
@@ -126,18 +154,7 @@ def compute_metrics(
     if not win.any():
         win = f_e >= f_sn
     fe_w, fm_w = f_e[win], f_m[win]
-    # oscillation over the longest contiguous stretch of the window
-    idx = np.flatnonzero(win)
-    osc = 0.0
-    if len(idx):
-        breaks = np.flatnonzero(np.diff(idx) > 1)
-        starts = np.r_[idx[0], idx[breaks + 1]]
-        ends = np.r_[idx[breaks], idx[-1]]
-        j = int(np.argmax(ends - starts))
-        osc = oscillation_rms(f_e[starts[j] : ends[j] + 1], dt)
-        losses = contact_losses(f_e[starts[j] : ends[j] + 1], f_sn)
-    else:
-        losses = 0
+    osc, losses = _stretch_oscillation(f_e, win, f_sn, dt)
     max_abs = float(max(np.max(np.abs(f_m), initial=0.0), np.max(np.abs(f_e), initial=0.0)))
     stable = max_abs < F_RUNAWAY_N and osc <= OSC_RMS_MAX_N and losses == 0
     return Metrics(
@@ -156,4 +173,47 @@ def compute_metrics(
         contact_losses=losses,
         mean_force_window_N=float(np.mean(fe_w)) if len(fe_w) else math.nan,
         window_s=float(np.count_nonzero(win)) * dt,
+    )
+
+
+@dataclass
+class SlaveMetrics:
+    """What a slave's own log says of a run: the contact force it measured, the stiffness
+    estimates it sent, how long it held for the master's silence. The slave does not know
+    the operator's task window, so its verdict looks at the longest contact instead."""
+
+    stable: bool
+    """No runaway force, and no oscillation above `OSC_RMS_MAX_N` over the longest
+    contact (f_e >= f_sn)."""
+    max_abs_force_N: float
+    osc_rms_N: float
+    """Over the longest contact."""
+    contact_s: float
+    """Length of the longest contact."""
+    stiffness_estimates: int
+    """How many times the estimate changed (each one is sent to the master)."""
+    holding_s: float
+    """Time spent holding the robot because the master was silent."""
+
+    def as_dict(self) -> dict[str, Any]:
+        return _rounded(self)
+
+
+def slave_metrics(
+    t_s: np.ndarray, f_e: np.ndarray, k: np.ndarray, holding: np.ndarray, f_sn: float
+) -> SlaveMetrics:
+    """`SlaveMetrics` of a slave's tick series (t_s, f_e in N, the estimate k, holding)."""
+    dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 1e-3
+    contact = f_e >= f_sn
+    part = longest_stretch(contact)
+    osc = 0.0 if part is None else oscillation_rms(f_e[part], dt)
+    max_abs = float(np.max(np.abs(f_e), initial=0.0))
+    k_known = np.where(np.isfinite(k), k, 0.0)
+    return SlaveMetrics(
+        stable=bool(max_abs < F_RUNAWAY_N and osc <= OSC_RMS_MAX_N),
+        max_abs_force_N=max_abs,
+        osc_rms_N=osc,
+        contact_s=0.0 if part is None else (part.stop - part.start) * dt,
+        stiffness_estimates=int(np.count_nonzero(np.diff(k_known) != 0)),
+        holding_s=float(np.count_nonzero(holding)) * dt,
     )

@@ -52,7 +52,8 @@ class MasterTick(_Record):
     `taken_boot`; -1 when none), the watchdog's `scale`, the operator's `phase` and
     `window`. Outputs: the rendered normal force before the scale `f_m` (the device gets
     `f_m * scale`), the model force `f_md`, the force `jump` a stiffness update caused (NaN
-    when none), the master `mode`, the model's `k_md` and `x_ref`, and the energy `E_m`."""
+    when none), the master `mode`, the model's `k_md` and `x_ref`, the energy `E_m`, and
+    the force change a model reset caused, `reset_jump` (NaN when none)."""
 
     t_ns: int
     p_m: Vec3
@@ -69,6 +70,7 @@ class MasterTick(_Record):
     k_md: float
     x_ref: float
     E_m: float
+    reset_jump: float = _NAN
 
 
 @dataclass(slots=True)
@@ -198,7 +200,7 @@ class MasterStation:
         next `step`: it reads the controller's outputs."""
         c = self.ctrl
         model = c.model
-        jump = c.jump
+        jump, reset_jump = c.jump, c.reset_jump
         if msg is None:
             seq = boot = -1
         else:
@@ -219,6 +221,7 @@ class MasterStation:
             model.k,
             model.x_ref,
             e_m,
+            _NAN if reset_jump is None else reset_jump,
         )
 
 

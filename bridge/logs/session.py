@@ -38,7 +38,7 @@ from bridge.logs.columns import (
 )
 from bridge.logs.writer import ChannelSpec, Recorder, _array_schema, wire_schema
 from bridge.wire.messages import MasterToSlave, SlaveTelemetry, SlaveToMaster, Vec3, WireMessage
-from bridge.wire.timesync import ClockReport
+from bridge.wire.timesync import ClockEstimate, ClockReport
 
 WIRE_TOPICS: dict[str, type[WireMessage]] = {
     "/m2s/state": MasterToSlave,
@@ -197,6 +197,40 @@ def clock_schema() -> tuple[str, bytes]:
     }
     title = "ammt.ClockReport"
     return title, json.dumps({"title": title, "type": "object", "properties": props}).encode()
+
+
+ALIGNMENT_KEY = "alignment.master"
+"""The log metadata record of how the master put the slave's send times on its own clock
+for its summary's metrics (`alignment_metadata`), which `ammt report` applies again."""
+
+
+def alignment_metadata(est: ClockEstimate | None) -> dict[str, str]:
+    """The record under `ALIGNMENT_KEY`: the final clock estimate, exactly (repr), or
+    that there was none and the arrival times stood in for the send times."""
+    if est is None:
+        return {"by": "arrival"}
+    return {
+        "by": "clock estimate",
+        "offset_ns": repr(float(est.offset_ns)),
+        "drift_ppm": repr(float(est.drift_ppm)),
+        "t_ref_ns": str(int(est.t_ref_ns)),
+    }
+
+
+def aligned_send_times(meta: dict, t_send_ns, arrival_ns):
+    """The slave's send times on the master's clock as the master's summary took them (the
+    record under `ALIGNMENT_KEY`); None for a log without the record (an older one)."""
+    import numpy as np
+
+    rec = meta.get(ALIGNMENT_KEY)
+    if not rec:
+        return None
+    if rec.get("by") != "clock estimate":
+        return np.asarray(arrival_ns)
+    est = ClockEstimate(
+        float(rec["offset_ns"]), float(rec["drift_ppm"]), int(rec["t_ref_ns"]), 0, 0.0
+    )
+    return np.asarray(est.to_own(np.asarray(t_send_ns)))
 
 
 def jsonable(obj):

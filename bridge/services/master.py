@@ -21,6 +21,7 @@ from bridge.control.metrics import compute_metrics
 from bridge.control.params import along
 from bridge.control.station import MasterStation
 from bridge.control.tasks import TASKS
+from bridge.logs.session import ALIGNMENT_KEY, alignment_metadata
 from bridge.net.endpoint import Endpoint
 from bridge.net.pairing import PairingError, PairRequest, request_pairing, wait_paired
 from bridge.net.transport import TransportError
@@ -276,8 +277,8 @@ class MasterService(ServiceBase):
                 self._t0_row = self.t0_ns = t
             if tk.jump == tk.jump:  # not NaN: a model update
                 st.jumps.append(((t - self._t0_row) * 1e-9, tk.jump))
-            elif ex.reset_jump == ex.reset_jump:
-                st.resets.append(((t - self._t0_row) * 1e-9, ex.reset_jump))
+            elif tk.reset_jump == tk.reset_jump:
+                st.resets.append(((t - self._t0_row) * 1e-9, tk.reset_jump))
             if ex.record:
                 self.rows.append(
                     (
@@ -377,6 +378,8 @@ class MasterService(ServiceBase):
             s2m = self.s2m_log.array()
             est = self.clock.estimate()
             t_slave = np.asarray(est.to_own(s2m[:, 0]) if est is not None else s2m[:, 1])
+            if self.rec is not None:  # `ammt report` aligns the log's messages the same way
+                self.rec.metadata(ALIGNMENT_KEY, alignment_metadata(est))
             order = np.argsort(t_slave)
             series["f_e"] = np.interp(t_ns, t_slave[order], s2m[order, 2])
             series["x_s"] = np.interp(t_ns, t_slave[order], s2m[order, 3])

@@ -5,7 +5,6 @@ the network process: its status record and its ring row (the `MasterTick` and
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from typing import Any
 
@@ -60,8 +59,6 @@ class MasterRowExtras:
     f_e: float
     x_s: float
     slave_mode: int
-    reset_jump: float
-    """The change of the rendered force a model reset caused this period (NaN: none)."""
     lateness_ns: int
     overruns: int
     record: bool
@@ -218,7 +215,6 @@ class MasterServo(ServoRole):
             device.set_force(st.force)
             out = st.sent
             payload = out.to_wire() if out is not None else b""
-            rj = ctrl.reset_jump
             push(
                 row(
                     tk,
@@ -227,7 +223,6 @@ class MasterServo(ServoRole):
                         f_e,
                         x_s,
                         slave_mode,
-                        math.nan if rj is None else rj,
                         loop.lateness_ns[-1],
                         loop.overruns,
                         i % rec_every == 0,

@@ -388,21 +388,21 @@ def test_record_default_output_is_unique_and_printed(tmp, capsys, monkeypatch):
     assert topics == {"/m2s/state", "/s2m/state"}
 
 
-def test_report_of_a_log_without_master_ticks_is_one_line(tmp, capsys):
-    """A complete MCAP log with no /master/tick channel (a slave's): `ammt report` refuses
+def test_report_of_a_log_without_ticks_is_one_line(tmp, capsys):
+    """A complete MCAP log with no tick channel (a bus recording's): `ammt report` refuses
     it in one line, exit 2, before naming or making an output directory."""
     from mcap.writer import Writer
 
-    log = tmp / "slave.mcap"
+    log = tmp / "bus.mcap"
     with open(log, "wb") as fh:
         w = Writer(fh)
         w.start()
-        sid = w.register_schema("tick", "jsonschema", b"{}")
-        cid = w.register_channel("/slave/tick", "json", sid, {"role": "slave"})
+        sid = w.register_schema("state", "jsonschema", b"{}")
+        cid = w.register_channel("/m2s/state", "json", sid, {"role": "recorder"})
         w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
         w.finish()
     before = snapshot(tmp)
     argv = ["report", str(log)]
     rc, err = run(argv, capsys)
     assert_refused(argv, rc, err, before, tmp)
-    assert "/master/tick" in err and "slave log" in err, err
+    assert "/slave/tick" in err and "recorder log" in err, err

@@ -72,6 +72,18 @@ def test_demo_logs_hold_every_message_sent_and_received(tmp_path):
         r = cli("replay", "--resim", str(f))
         assert r.returncode == 0, r.stdout + r.stderr
         assert "bit-identical" in r.stdout
+    # each side's report: the master's metrics are its summary's (one function, and the
+    # slave's messages aligned as the summary aligned them); the slave's, what it saw
+    for f in (m_log, s_log):
+        r = cli("report", str(f), "-o", str(tmp_path / f"report-{f.stem}"))
+        assert r.returncode == 0, r.stderr
+    rm = json.loads((tmp_path / "report-master" / "metrics.json").read_text())
+    for k, v in ms["metrics"].items():
+        assert rm[k] == (float(f"{v:.6g}") if isinstance(v, float) else v), (k, rm[k], v)
+    rs = json.loads((tmp_path / "report-slave" / "metrics.json").read_text())
+    assert rs["stiffness_estimates"] > 0 and rs["max_abs_force_N"] > 1.0, rs
+    assert rs["delay_m2s_ms_p50"] > 0 and "slave_period_us_p50" in rs, rs
+    assert "(slave log)" in (tmp_path / "report-slave" / "index.html").read_text()
 
 
 def test_kill_mid_recording_then_recover(tmp_path):

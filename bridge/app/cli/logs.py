@@ -335,8 +335,8 @@ def _republish(args, session, sel, pair: str, stand_in, stop) -> int:
     return 0
 
 
-def _report_needs_master_ticks(path: Path) -> None:
-    """A complete log without a /master/tick channel (a slave's, a recording's) cannot make
+def _report_needs_ticks(path: Path) -> None:
+    """A complete log without a tick channel (a recording's, `ammt record`) cannot make
     a report: refused from its summary section, before an output directory is named or
     made (one line, nothing written). A log without a summary is left to the report."""
     from mcap.reader import make_reader
@@ -349,11 +349,11 @@ def _report_needs_master_ticks(path: Path) -> None:
     if summary is None or not summary.channels:
         return
     topics = {c.topic for c in summary.channels.values()}
-    if not any(t.startswith("/master/tick") for t in topics):
+    if not any(t.startswith(("/master/tick", "/slave/tick")) for t in topics):
         roles = sorted({c.metadata.get("role", "?") for c in summary.channels.values()})
         raise ConfigError(
-            f"{path}: no /master/tick channel (a {'/'.join(roles)} log; the report needs a "
-            "master's or the simulator's)"
+            f"{path}: no /master/tick or /slave/tick channel (a {'/'.join(roles)} log; the "
+            "report needs a master's, a slave's or the simulator's)"
         )
 
 
@@ -370,7 +370,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         check_mcap(path)
     except NotMcapError as e:
         raise ConfigError(str(e)) from None
-    _report_needs_master_ticks(path)
+    _report_needs_ticks(path)
     with output_dir("report", args.output, args.force) as out:
         try:
             page = make_report(path, out)
