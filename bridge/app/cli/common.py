@@ -274,16 +274,37 @@ def names_flag(
     return tuple(names)
 
 
-def add_zenoh_args(p: argparse.ArgumentParser, connect_help: str) -> None:
+MODES = ("peer", "client", "router")
+"""Zenoh's session modes, the choices of every command's --mode."""
+
+TOOL_MODE_DEFAULT = (
+    "client of --connect (a peer sees only what it is connected to; a client gets every "
+    "answer its router or peer routes); peer with --listen only"
+)
+"""What the tools (status, link, record, replay) take when --mode is not given."""
+
+
+def add_mode_arg(p: argparse.ArgumentParser, default: str) -> None:
+    """--mode: one set of choices everywhere; `default` says what happens without it."""
+    p.add_argument("--mode", choices=MODES, help=f"Zenoh session mode (default: {default})")
+
+
+def add_zenoh_args(
+    p: argparse.ArgumentParser,
+    connect_help: str,
+    mode_default: str = TOOL_MODE_DEFAULT,
+    listen_default: str = "none",
+) -> None:
     """--connect, --listen and --mode, shared by the services, record and replay."""
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help=connect_help)
     p.add_argument(
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: "
+        f"{listen_default})",
     )
-    p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
+    add_mode_arg(p, mode_default)
     add_security_args(p)
 
 
@@ -295,11 +316,14 @@ def add_security_args(p: argparse.ArgumentParser) -> None:
         "mutual TLS with access control by certificate (all three together; make them with "
         "`ammt certs init`); every endpoint is then tls/HOST:PORT",
     )
-    g.add_argument("--tls-ca", metavar="FILE", help="the CA certificate (ca.pem)")
+    none = "default: the config's [security] table, else no TLS"
+    g.add_argument("--tls-ca", metavar="FILE", help=f"the CA certificate, ca.pem ({none})")
     g.add_argument(
-        "--tls-cert", metavar="FILE", help="this process's certificate (master.pem, ...)"
+        "--tls-cert",
+        metavar="FILE",
+        help=f"this process's certificate, master.pem, ... ({none})",
     )
-    g.add_argument("--tls-key", metavar="FILE", help="its private key (master.key, ...)")
+    g.add_argument("--tls-key", metavar="FILE", help=f"its private key, master.key, ... ({none})")
 
 
 def security_overrides(args: argparse.Namespace) -> dict[str, str]:

@@ -475,14 +475,14 @@ def add_parsers(sub: Subparsers) -> None:
     rc.add_argument(
         "--duration",
         type=finite_float(0.0, MAX_SECONDS, of="seconds"),
-        help="stop after this long, s (0 or none: until SIGINT)",
+        help="stop after this long, s (default 0: until SIGINT)",
     )
     rc.add_argument(
         "--key",
         metavar="FILE",
         help="the pair key file of a keyed pair (`ammt key -o FILE`): each message's MAC is "
-        "checked and the payload kept without it; without it a keyed pair's messages are "
-        "kept as rejected",
+        "checked and the payload kept without it (default: none; a keyed pair's messages "
+        "are then kept as rejected)",
     )
     add_force_arg(rc, "replace an -o file that exists")
     rc.set_defaults(func=cmd_record)
@@ -515,7 +515,7 @@ def add_parsers(sub: Subparsers) -> None:
         nargs="+",
         metavar="TOPIC",
         help="topic names or regular expressions, space-separated, e.g. "
-        "--topics /s2m/state 's2m/.*'",
+        "--topics /s2m/state 's2m/.*' (default: every wire topic the log sent or saw)",
     )
     rp.add_argument(
         "--start",
@@ -526,7 +526,8 @@ def add_parsers(sub: Subparsers) -> None:
     rp.add_argument(
         "--end",
         type=finite_float(0.0, MAX_SECONDS, of="seconds"),
-        help="offset from the log's first message where to stop, s (after --start)",
+        help="offset from the log's first message where to stop, s (after --start; default: "
+        "the log's end)",
     )
     rp.add_argument("--pair", help="publish under this pair (default: the recorded one)")
     rp.add_argument(
@@ -538,7 +539,8 @@ def add_parsers(sub: Subparsers) -> None:
     rp.add_argument(
         "--key",
         metavar="FILE",
-        help="with --as-slave: the pair key file (`ammt key -o FILE`) to sign with",
+        help="with --as-slave: the pair key file (`ammt key -o FILE`) to sign with (default: "
+        "none, unsigned)",
     )
     rp.add_argument(
         "--wait-peer",

@@ -128,18 +128,22 @@ def add_parsers(sub: Subparsers) -> None:
         "router`, key ammt/@router/<name>/status. Exit 0 on a clean stop, 1 when it cannot "
         "listen or connect, 2 on a bad config.",
     )
-    p.add_argument("-c", "--config", help="TOML config (see configs/router.toml)")
+    p.add_argument(
+        "-c", "--config", help="TOML config, see configs/router.toml (default: none, built-in)"
+    )
     p.add_argument(
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help="listen here instead of the config's endpoints (repeatable), e.g. tcp/192.0.2.1:7447",
+        help="listen here instead of the config's endpoints (repeatable), e.g. "
+        "tcp/192.0.2.1:7447 (default: the config's, else tcp/127.0.0.1:7447)",
     )
     p.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help="another router to connect to, instead of the config's (repeatable)",
+        help="another router to connect to, instead of the config's (repeatable; default: "
+        "the config's, else none)",
     )
     p.add_argument("--name", help="the router's name in its status key (default: its Zenoh id)")
     add_security_args(p)

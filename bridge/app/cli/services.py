@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import functools
 import inspect
 import json
@@ -13,7 +14,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from bridge.app.cli.common import (
+    TOOL_MODE_DEFAULT,
     TypedFlag,
+    add_mode_arg,
     add_output_dir_arg,
     add_security_args,
     add_zenoh_args,
@@ -41,53 +44,184 @@ def driver_default(cls: type, name: str) -> Any:
     return inspect.signature(cls).parameters[name].default
 
 
+@dataclasses.dataclass(frozen=True)
+class ConfigFlag:
+    """A service flag that sets one config key: its `dest` on the parsed arguments, the
+    `flag`, the `table` ("{role}": the service's own, [master] or [slave]) and `key` it
+    sets, what it is (`help`, its unit in `unit`), the roles that have it and argparse's
+    other keywords. Its default in `--help` is the config's default, read from the
+    config classes, not written here."""
+
+    dest: str
+    flag: str
+    table: str
+    key: str
+    help: str
+    unit: str = ""
+    roles: tuple[str, ...] = ("master", "slave")
+    kw: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def table_of(self, role: str) -> str:
+        return self.table.format(role=role)
+
+
+CONFIG_FLAGS = (
+    ConfigFlag("pair", "--pair", "transport", "pair", "pair name: keys under ammt/<pair>/"),
+    ConfigFlag(
+        "scheme",
+        "--scheme",
+        "control",
+        "scheme",
+        "control scheme; must match the other side's",
+        kw={"choices": [m.value for m in Scheme]},
+    ),
+    ConfigFlag(
+        "delay_ms",
+        "--delay-ms",
+        "link",
+        "delay_ms",
+        "link shim delay on this side's egress, 0 to 60000",
+        " ms",
+        kw={"type": finite_float(of="ms")},
+    ),
+    ConfigFlag(
+        "rate_hz",
+        "--rate-hz",
+        "{role}",
+        "rate_hz",
+        "loop rate, 1 to 4000",
+        " Hz",
+        kw={"type": finite_float(of="Hz")},
+    ),
+    ConfigFlag(
+        "duration",
+        "--duration",
+        "{role}",
+        "duration_s",
+        "stop after this long (0: until stopped)",
+        " s",
+        kw={"type": finite_float(of="seconds")},
+    ),
+    ConfigFlag(
+        "wait_peer",
+        "--wait-peer",
+        "master",
+        "wait_peer_s",
+        "how long to wait for the slave at start, 0 to 3600",
+        " s",
+        roles=("master",),
+        kw={"type": finite_float(of="seconds")},
+    ),
+    ConfigFlag(
+        "task",
+        "--task",
+        "sim",
+        "task",
+        "simulated task (sim drivers)",
+        kw={"choices": list(TASKS)},
+    ),
+    ConfigFlag(
+        "seed",
+        "--seed",
+        "sim",
+        "seed",
+        "simulated subject / sensor noise (sim drivers), >= 0",
+        kw={"type": integer()},
+    ),
+    ConfigFlag(
+        "env",
+        "--env",
+        "sim",
+        "env",
+        "simulated object",
+        roles=("slave",),
+        kw={"choices": list(ENVIRONMENTS)},
+    ),
+)
+"""The service flags that each set one config key (the others: --mode, --listen,
+--connect, --key, the TLS files and --set, in `_service_overrides`)."""
+
+
+def _config_default(role: str, table: str, key: str) -> str:
+    """A service config's default for [table] key, as a user writes it."""
+    from enum import Enum
+
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+
+    cfg = (MasterServiceConfig if role == "master" else SlaveServiceConfig)()
+    v = getattr(getattr(cfg, table), key)
+    if isinstance(v, Enum):
+        v = v.value
+    if isinstance(v, (tuple, list)):
+        return ", ".join(map(str, v)) or "none"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _from_config(role: str, table: str, key: str, unit: str = "") -> str:
+    return f"default: [{table}] {key} of the config, else {_config_default(role, table, key)}{unit}"
+
+
+def parse_set(items: list[str] | None, tables: set[str]) -> dict[str, dict[str, Any]]:
+    """`--set TABLE.KEY=VALUE` items as overrides ({table: {key: value}}), VALUE read as a
+    TOML value (`--set link.loss=0.01`, `--set transport.connect='["tcp/..."]'`), else
+    taken as a string. A malformed item or an unknown table is a `ConfigError`."""
+    import tomllib
+
+    out: dict[str, dict[str, Any]] = {}
+    for item in items or []:
+        name, eq, text = item.partition("=")
+        table, dot, key = name.strip().partition(".")
+        if not (eq and dot and table and key):
+            raise ConfigError(f"{item}: expected TABLE.KEY=VALUE, e.g. link.delay_ms=50")
+        if table not in tables:
+            raise ConfigError(
+                f"{item}: no table [{table}]; the tables are {', '.join(sorted(tables))}"
+            )
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        out.setdefault(table, {})[key] = value
+    return out
+
+
 def _service_overrides(args: argparse.Namespace, role: str) -> dict[str, dict]:
-    o: dict[str, dict] = {role: {}, "transport": {}, "link": {}, "control": {}, "sim": {}}
-    if args.rate_hz is not None:
-        o[role]["rate_hz"] = args.rate_hz
-    if args.duration is not None:
-        o[role]["duration_s"] = args.duration
-    if role == "master" and args.wait_peer is not None:
-        o[role]["wait_peer_s"] = args.wait_peer
-    for key in ("pair", "mode"):
-        if getattr(args, key) is not None:
-            o["transport"][key] = getattr(args, key)
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+
+    kind = MasterServiceConfig if role == "master" else SlaveServiceConfig
+    o: dict[str, dict] = {}
+    for table, values in parse_set(
+        getattr(args, "set", None), set(kind.__dataclass_fields__) | {"security"}
+    ).items():
+        o.setdefault(table, {}).update(values)
+    for f in CONFIG_FLAGS:
+        value = getattr(args, f.dest, None) if role in f.roles else None
+        if value is not None:
+            o.setdefault(f.table_of(role), {})[f.key] = value
+    t = o.setdefault("transport", {})
+    if args.mode is not None:
+        t["mode"] = args.mode
     if args.listen:
-        o["transport"]["listen"] = list(args.listen)
+        t["listen"] = list(args.listen)
     elif args.mode == "client":  # a client listens nowhere, whatever the file's listen says
-        o["transport"]["listen"] = []
+        t["listen"] = []
     if args.connect:
-        o["transport"]["connect"] = list(args.connect)
-    if args.delay_ms is not None:
-        o["link"]["delay_ms"] = args.delay_ms
-    if args.scheme is not None:
-        o["control"]["scheme"] = args.scheme
-    for key in ("task", "seed", "env"):
-        if getattr(args, key, None) is not None:
-            o["sim"][key] = getattr(args, key)
+        t["connect"] = list(args.connect)
     if getattr(args, "key", None):
-        o["pairing"] = {"key_file": args.key}
-    o["security"] = security_overrides(args)
+        o.setdefault("pairing", {})["key_file"] = args.key
+    o.setdefault("security", {}).update(security_overrides(args))
     return {k: v for k, v in o.items() if v}
 
 
-SERVICE_FLAGS = {
-    "rate_hz": "--rate-hz",
-    "duration": "--duration",
-    "wait_peer": "--wait-peer",
-    "pair": "--pair",
+SERVICE_FLAGS = {f.dest: f.flag for f in CONFIG_FLAGS} | {
     "mode": "--mode",
     "listen": "--listen",
     "connect": "--connect",
-    "delay_ms": "--delay-ms",
-    "scheme": "--scheme",
-    "task": "--task",
-    "seed": "--seed",
-    "env": "--env",
     "key": "--key",
     "tls_ca": "--tls-ca",
     "tls_cert": "--tls-cert",
     "tls_key": "--tls-key",
+    "set": "--set",
 }
 """The flags `_service_overrides` puts into a master or slave config (attribute: flag)."""
 
@@ -661,41 +795,35 @@ def _add_service_parser(sub: Subparsers, role: str) -> None:
             "Exit 0 on a clean stop, 1 on a device or transport failure, 2 on a bad config."
         ),
     )
-    p.add_argument("-c", "--config", help=f"TOML config (see configs/{role}.toml)")
-    p.add_argument("--pair", help="pair name: keys under ammt/<pair>/ (default demo)")
-    add_zenoh_args(p, f"Zenoh endpoint of the {other} or a router (repeatable)")
     p.add_argument(
-        "--scheme",
-        choices=[m.value for m in Scheme],
-        help="control scheme; must match the other side's",
+        "-c",
+        "--config",
+        help=f"TOML config, configs/{role}.toml shows every key (default: none, the built-in "
+        "defaults)",
     )
     p.add_argument(
-        "--delay-ms",
-        dest="delay_ms",
-        type=finite_float(of="ms"),
-        help=f"link shim delay on this side's egress ({role} to {other}), ms, 0 to 60000",
+        "--set",
+        action="append",
+        metavar="TABLE.KEY=VALUE",
+        help="set any config key, VALUE in TOML (repeatable; over the file, under the flags "
+        "below; default: none), e.g. --set link.loss=0.01 --set watchdog.timeout_ms=100",
     )
-    p.add_argument(
-        "--rate-hz", dest="rate_hz", type=finite_float(of="Hz"), help="loop rate, 1 to 4000 Hz"
+    add_zenoh_args(
+        p,
+        f"Zenoh endpoint of the {other} or a router (repeatable; "
+        + _from_config(role, "transport", "connect")
+        + ")",
+        mode_default=_from_config(role, "transport", "mode").removeprefix("default: "),
+        listen_default=_from_config(role, "transport", "listen").removeprefix("default: "),
     )
-    p.add_argument(
-        "--duration",
-        type=finite_float(of="seconds"),
-        help="stop after this many seconds (0: until stopped)",
-    )
-    p.add_argument("--task", choices=list(TASKS), help="simulated task (sim drivers)")
-    p.add_argument(
-        "--seed", type=integer(), help="simulated subject / sensor noise (sim drivers), >= 0"
-    )
-    if role == "slave":
-        p.add_argument("--env", choices=list(ENVIRONMENTS), help="simulated object")
-    else:
-        p.add_argument(
-            "--wait-peer",
-            dest="wait_peer",
-            type=finite_float(of="seconds"),
-            help="seconds to wait for the slave at start, 0 to 3600 (default 10)",
-        )
+    for f in CONFIG_FLAGS:
+        if role in f.roles:
+            p.add_argument(
+                f.flag,
+                dest=f.dest,
+                help=f"{f.help} ({_from_config(role, f.table_of(role), f.key, f.unit)})",
+                **f.kw,
+            )
     add_output_dir_arg(
         p, "none; given, series.csv and summary.json are written there at exit", force=False
     )
@@ -705,7 +833,8 @@ def _add_service_parser(sub: Subparsers, role: str) -> None:
         "--key",
         metavar="FILE",
         help="pair key file (64 hex digits; `ammt key -o FILE`): every message then carries "
-        "a MAC and unauthenticated ones are dropped; sets [pairing] key_file",
+        "a MAC and unauthenticated ones are dropped; sets [pairing] key_file (default: the "
+        "config's [pairing] key_file, else none: unauthenticated, with a warning)",
     )
     p.add_argument(
         "--insecure",
@@ -778,11 +907,7 @@ def _add_query_parsers(sub: Subparsers) -> None:
             metavar="ENDPOINT",
             help=f"the slave's or a router's Zenoh endpoint (default {DEFAULT_TOOL_ENDPOINT})",
         )
-        q.add_argument(
-            "--mode",
-            choices=["client", "peer"],
-            help="Zenoh mode (default client: a peer sees only what it is connected to)",
-        )
+        add_mode_arg(q, TOOL_MODE_DEFAULT.partition(";")[0])
         q.add_argument(
             "--timeout",
             type=finite_float(0.0, 600.0, lo_open=True, of="seconds"),
@@ -793,7 +918,8 @@ def _add_query_parsers(sub: Subparsers) -> None:
             "--key",
             metavar="FILE",
             help="the pair key file of a keyed pair (`ammt key -o FILE`): the query is "
-            "sealed with it and only answers sealed with it are taken",
+            "sealed with it and only answers sealed with it are taken (default: none, for "
+            "an unkeyed pair)",
         )
         add_security_args(q)
         q.set_defaults(func=cmd_query)
@@ -837,7 +963,11 @@ def add_demo_parsers(sub: Subparsers) -> None:
     si.add_argument(
         "--task", choices=list(TASKS), help="the task (default: the config's [sim], else press)"
     )
-    si.add_argument("--seed", type=integer(), help="the simulated object's noise, >= 0")
+    si.add_argument(
+        "--seed",
+        type=integer(),
+        help="the simulated object's noise, >= 0 (default: the config's [sim], else 0)",
+    )
     si.set_defaults(func=cmd_standins)
 
     d = sub.add_parser(
@@ -895,8 +1025,12 @@ def add_demo_parsers(sub: Subparsers) -> None:
         choices=list(ENVIRONMENTS),
         help="the slave's simulated object (default quadratic, as `ammt slave --env`)",
     )
-    d.add_argument("--master-config", help="TOML config for the master (flags still apply)")
-    d.add_argument("--slave-config", help="TOML config for the slave (flags still apply)")
+    d.add_argument(
+        "--master-config", help="TOML config for the master, flags still apply (default: none)"
+    )
+    d.add_argument(
+        "--slave-config", help="TOML config for the slave, flags still apply (default: none)"
+    )
     add_output_dir_arg(
         d,
         'a new runs/demo-<date>-<time>-<pid>[-n], printed on stderr and in the JSON as "output"; '

@@ -289,7 +289,7 @@ def add_parsers(sub: Subparsers) -> None:
         "-c",
         "--config",
         help="TOML file with [sim], [control], [subject] tables "
-        "(see configs/sim.toml); flags override it",
+        "(see configs/sim.toml); flags override it (default: none, the built-in defaults)",
     )
     s.add_argument(
         "--scheme",
@@ -355,9 +355,9 @@ def add_parsers(sub: Subparsers) -> None:
         "-c",
         "--config",
         help="TOML file: [control] and [subject] apply to every "
-        "run ([subject] keys fix those fields of every drawn subject)",
+        "run ([subject] keys fix those fields of every drawn subject; default: none)",
     )
-    c.add_argument("--seed", type=integer(), help="first virtual subject (default 0)")
+    c.add_argument("--seed", type=integer(), help="first virtual subject, an index (default 0)")
     c.add_argument(
         "--subjects",
         type=integer(1, MAX_SUBJECTS),
@@ -395,7 +395,8 @@ def add_parsers(sub: Subparsers) -> None:
         help="rerun the grid once per value of KEY and write a sensitivity table (rows: scheme "
         "x delay, columns: the values, cells: stable n/N, median e_em); KEY is a numeric "
         "[control] field (mmt_rls_lambda, fmu_rate_N_per_s, ...) or subject.<field> "
-        "(subject.hand_damping, ...). Repeatable: each KEY is swept alone from the config",
+        "(subject.hand_damping, ...). Repeatable: each KEY is swept alone from the config "
+        "(default: no sweep)",
     )
     c.add_argument("--no-plot", action="store_true", help="skip the figures")
     c.set_defaults(func=cmd_experiment)

@@ -177,14 +177,16 @@ def add_force_task_parser(esub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="TOML file: [sim] with slave, operator, env, duration_s; [control] for every "
         "run (not scheme); [subject] fixes those fields of every drawn subject; "
-        "[operator] parameters of the operator model. Flags override it",
+        "[operator] parameters of the operator model. Flags override it (default: none)",
     )
     p.add_argument(
         "--subjects",
         type=integer(1, MAX_SUBJECTS),
         help=f"virtual subjects, seeds seed .. seed+N-1 (default {SUBJECTS}, as the paper)",
     )
-    p.add_argument("--seed", type=integer(0, 2**62), help="first virtual subject (default 0)")
+    p.add_argument(
+        "--seed", type=integer(0, 2**62), help="first virtual subject, an index (default 0)"
+    )
     p.add_argument(
         "--delays",
         nargs="+",

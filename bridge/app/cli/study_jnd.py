@@ -79,7 +79,9 @@ def add_jnd_parser(esub: argparse._SubParsersAction) -> None:
         default=21,
         help="virtual subjects (default 21, as the paper)",
     )
-    j.add_argument("--seed", type=integer(0, 2**62), default=0, help="first seed (default 0)")
+    j.add_argument(
+        "--seed", type=integer(0, 2**62), default=0, help="first seed, an index (default 0)"
+    )
     j.add_argument(
         "--delays",
         nargs="+",
