@@ -29,6 +29,7 @@ SLAVE_MM, FORCE_N, HAND_MM = 2.0, 0.5, 5.0
 MODEL_RATE_N_PER_S = 400.0
 """`[limits] model_rate_N_per_s`'s default."""
 SETTLE_S = 1.0
+HOLD_S = 10.0
 FORCE_MODE, RENDERING = 2, 1
 
 
@@ -94,10 +95,17 @@ def figures(pair: Pair, t0: float, t1: float) -> dict[str, float]:
 @pytest.mark.parametrize("direction", ["s2m", "m2s"])
 def test_a_two_second_cut_during_the_hold(pair_factory, tmp_path, direction):
     key = generate_key(tmp_path / "pair.key")
-    pair = pair_factory(delay_ms=50.0, duration_s=20.0, key=key)
+    # the operator holds from 0.9 x 4 N on, for 10 s (5 s by default: beside two busy
+    # processes the status and link queries around the cut took the window past it)
+    pair = pair_factory(
+        delay_ms=50.0,
+        duration_s=30.0,
+        key=key,
+        extra_master=["--set", f"subject.hold_s={HOLD_S}"],
+    )
     pair.start_slave()
     pair.start_master()
-    # the operator holds from 0.9 x 4 N on, for 5 s: cut 1 s into it
+    # cut 1 s into the hold
     pair.wait_master_state(lambda s: s["f_m"] > 3.6, 30, "the hold")
     time.sleep(1.0)
     role = "slave" if direction == "s2m" else "master"  # the shim is on the sender's egress
@@ -110,7 +118,7 @@ def test_a_two_second_cut_during_the_hold(pair_factory, tmp_path, direction):
     assert pair.stop("slave") == 0
     f = figures(pair, t0, t1)
     print(direction, {k: round(v, 3) for k, v in f.items()})
-    assert f["hold_phase_throughout"], f  # the case is the hold's
+    assert f["hold_phase_throughout"], f  # the case is the hold's: the premise, not a check
     assert f["slave_in_force_mode"] and f["slave_force_min_N"] > 1.0, f
     assert f["slave_displacement_mm"] < SLAVE_MM, f
     assert f["slave_force_rise_N"] < FORCE_N, f
