@@ -8,6 +8,7 @@ import time
 
 import zenoh
 
+from bridge.net.security import tls_diagnosis
 from bridge.net.transport import (
     ConfigHook,
     Keys,
@@ -48,6 +49,7 @@ class Endpoint:
         control: ControlAuth | None = None,
     ) -> None:
         self.role = role
+        self.tc = tc
         self.keys = Keys(tc.pair)
         self.session = open_session(tc, configure)  # configure: TLS and access control
         if tc.mode == "peer" and any(True for _ in self.session.info.routers_zid()):
@@ -146,9 +148,10 @@ class Endpoint:
             if self.peer_alive(peer):
                 return
             if time.monotonic() > t_end:
+                tls = tls_diagnosis(self.tc.connect, self.tc.security)
                 raise TransportError(
-                    f"no {peer} answered on {self.keys.alive(peer)} within {timeout_s:g} s "
-                    f"(is `ammt {peer}` running with the same pair and endpoints?)"
+                    f"no {peer} answered on {self.keys.alive(peer)} within {timeout_s:g} s"
+                    + (tls or f" (is `ammt {peer}` running with the same pair and endpoints?)")
                 )
             time.sleep(0.05)
 

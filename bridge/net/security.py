@@ -314,3 +314,64 @@ def security_table(
             table[k] = str(base / v)
     table.update(overrides)
     return build(SecurityConfig, table, f"{where} [security]")
+
+
+def probe_tls(endpoint: str, sec: SecurityConfig, timeout_s: float = 2.0) -> str | None:
+    """Why this process cannot link to `endpoint` (tls/HOST:PORT) with `sec`'s files, in
+    words, or None when a TLS handshake with it succeeds (or it is not a TLS endpoint).
+
+    Zenoh retries a failed link without telling its caller, so a wrong CA or a certificate
+    without the host's name looked like a peer that never came; this handshake, made as
+    Zenoh makes it (the CA, this process's certificate, the host's name checked), tells
+    them apart: nothing listening, the other side's certificate not verifying against the
+    CA (another CA, another name), or the other side refusing this one's certificate."""
+    import socket
+    import ssl
+
+    proto, _, addr = endpoint.partition("/")
+    if proto != "tls" or not sec.enabled:
+        return None
+    host, _, port = addr.rpartition(":")
+    host = host.strip("[]")
+    where = f"{host}:{port}"
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    ctx.load_verify_locations(sec.ca)
+    ctx.load_cert_chain(sec.cert, sec.key)
+    try:
+        raw = socket.create_connection((host, int(port)), timeout=timeout_s)
+    except OSError as e:
+        return f"nothing answers on {where} ({e.strerror or e}): is the other side running?"
+    try:
+        with ctx.wrap_socket(raw, server_hostname=host) as tls:
+            # TLS 1.3: a server that refuses the client's certificate says so after the
+            # client's side of the handshake, in an alert on the first read
+            tls.settimeout(0.5)
+            try:
+                tls.recv(1)
+            except TimeoutError:
+                pass
+    except ssl.SSLCertVerificationError as e:
+        if e.verify_code in (62, 64):  # X509_V_ERR_HOSTNAME_MISMATCH, _IP_ADDRESS_MISMATCH
+            why = f"it is not made for {host!r} (`ammt certs init --host {host}`)"
+        else:
+            why = f"it is not signed by the CA in {sec.ca}"
+        return f"TLS: the certificate {where} presents does not verify ({e.verify_message}): {why}"
+    except ssl.SSLError as e:
+        return (
+            f"TLS: {where} refused this process's certificate {sec.cert} "
+            f"({e.reason or e}): not signed by the CA it trusts?"
+        )
+    except OSError as e:
+        return f"TLS: the handshake with {where} failed ({e.strerror or e})"
+    finally:
+        raw.close()
+    return None
+
+
+def tls_diagnosis(endpoints: Iterable[str], sec: SecurityConfig | None) -> str:
+    """`probe_tls` of each endpoint as one clause to end an error with ("" when every
+    handshake succeeds or security is off)."""
+    if sec is None or not sec.enabled:
+        return ""
+    found = [m for m in (probe_tls(e, sec) for e in endpoints) if m]
+    return ("; " + "; ".join(found)) if found else ""

@@ -41,7 +41,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from bridge.net.security import SecurityConfig, apply_security, check_identity
+from bridge.net.security import SecurityConfig, apply_security, check_identity, tls_diagnosis
 from bridge.wire.clock import Clock, WallClock
 from bridge.wire.control import REFUSAL, ControlAuth
 from bridge.wire.link import ALLOWED, LinkSettings, LinkShim, show_value
@@ -229,6 +229,9 @@ def open_session(tc: TransportConfig, configure: ConfigHook | None = None) -> ze
         if "in use" in msg.lower() or "addrinuse" in msg.lower():
             raise TransportError(f"cannot listen on {where}: address already in use") from None
         if tc.mode == "client" and "unable to connect" in msg.lower():
+            tls = tls_diagnosis(tc.connect, tc.security)
+            if tls:
+                raise TransportError(f"cannot connect to {', '.join(tc.connect)}{tls}") from None
             raise TransportError(
                 f"cannot connect to {', '.join(tc.connect)}: nothing answers there (is the "
                 f"slave or the router running, and is that its endpoint?)"

@@ -44,6 +44,8 @@ from bridge.net.security import (
     acl_config,
     apply_security,
     check_identity,
+    probe_tls,
+    tls_diagnosis,
 )
 
 PAIR = "sec"
@@ -582,3 +584,44 @@ def test_direct_peer_topology(certs: Path) -> None:
         assert replies(mon, f"{ROOT}/slave/status") == [b"status"]
         assert replies(mon, f"{ROOT}/slave/link") == []
         assert replies(master, f"{ROOT}/slave/link") == []
+
+
+# ------------------------------------------------------------------------------ diagnosis
+
+
+def test_a_tls_failure_is_named_as_one(routed: Net, certs: Path, other_ca: Path, tmp_path: Path):
+    """`probe_tls` tells a working TLS link from a wrong CA, a certificate without the
+    host's name and nothing listening (Zenoh itself only retries, silently)."""
+    assert probe_tls(routed.endpoint, sec(certs, "master")) is None  # the positive control
+    wrong_ca = probe_tls(routed.endpoint, sec(other_ca, "master"))
+    assert wrong_ca and wrong_ca.startswith("TLS:") and "not signed by the CA" in wrong_ca, wrong_ca
+    d = tmp_path / "elsewhere"
+    init_certs(d, PAIR, hosts=("example.org",))
+    ep = f"tls/127.0.0.1:{free_port()}"
+    with zenoh.open(config("router", listen=(ep,), security=sec(d, "router"))):
+        named = probe_tls(ep, sec(d, "master"))
+        assert named and named.startswith("TLS:") and "not made for '127.0.0.1'" in named, named
+        assert probe_tls(ep.replace("127.0.0.1", "localhost"), sec(d, "master"))
+    gone = probe_tls(f"tls/127.0.0.1:{free_port()}", sec(certs, "master"))
+    assert gone and gone.startswith("nothing answers on 127.0.0.1:"), gone
+    assert probe_tls(f"tcp/127.0.0.1:{free_port()}", sec(certs, "master")) is None  # not TLS
+    assert tls_diagnosis([routed.endpoint], sec(certs, "master")) == ""
+    assert tls_diagnosis([routed.endpoint], sec(other_ca, "master")).startswith("; TLS:")
+
+
+def test_the_services_and_tools_say_tls_when_tls_fails(routed: Net, other_ca: Path) -> None:
+    """A client (the tools) with another CA's files cannot open its session: the error says
+    TLS; a peer (the services) opens one, and its wait for the other side ends with it."""
+    from bridge.net.endpoint import Endpoint
+    from bridge.net.transport import TransportConfig, TransportError, open_session
+    from bridge.wire.link import LinkSettings
+
+    wrong = sec(other_ca, "master")
+    client = TransportConfig(pair=PAIR, mode="client", connect=(routed.endpoint,), security=wrong)
+    with pytest.raises(TransportError, match="TLS: the certificate .* not signed by the CA"):
+        open_session(client)
+    peer = TransportConfig(pair=PAIR, mode="peer", connect=(routed.endpoint,), security=wrong)
+    with Endpoint("master", peer, f"{ROOT}/m2s/state", LinkSettings(), dict) as ep:
+        with pytest.raises(TransportError) as e:
+            ep.wait_peer("slave", 0.5, threading.Event())
+    assert "no slave answered" in str(e.value) and "; TLS: the certificate" in str(e.value)
