@@ -25,7 +25,7 @@ from bridge.control.tasks import Phase, make_task
 from devices.interfaces import ForceSensor, HapticDevice, Robot, Vec3
 from sim_backends.environments import Environment, make_environment
 from sim_backends.haptic import SimHapticDevice
-from sim_backends.operator import OPERATORS
+from sim_backends.operators import OPERATORS
 from sim_backends.robot import IdealRobot, SimRobot
 from sim_backends.sensor import IdealForceSensor, SimForceSensor
 

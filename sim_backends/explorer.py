@@ -45,7 +45,7 @@ from typing import ClassVar
 import numpy as np
 
 from bridge.control.tasks import Phase, Task
-from sim_backends.operator import OPERATORS, OperatorModel, SubjectV2
+from sim_backends.operator import OperatorModel, SubjectV2
 
 Vec3 = tuple[float, float, float]
 
@@ -157,7 +157,7 @@ class Explorer:
 
 
 class ExplorerModel(OperatorModel):
-    """`OPERATORS["explorer"]`: draws the subject from the v2 population
+    """`sim_backends.operators.OPERATORS["explorer"]`: draws the subject from the v2 population
     (`SubjectV2.sample`) and builds the explorer from `operator_params`."""
 
     name = "explorer"
@@ -172,11 +172,6 @@ class ExplorerModel(OperatorModel):
     ) -> Explorer:
         self.check_params(params)
         return Explorer(subject, task, plan_dt, params)
-
-
-OPERATORS["explorer"] = ExplorerModel()
-"""Registered here (imported at the end of `sim_backends.operator`, so the name exists
-whichever module is imported first)."""
 
 
 def exploration_time(

@@ -26,7 +26,8 @@ results stay reproducible. Model "v2" (`SimOperatorV2`, `SubjectV2`, issue 12) r
 the FELT force after a proprioceptive delay under a slower visual supervisory loop, has
 signal-dependent motor noise and physiological tremor, and a hand impedance with cross
 terms between the lateral and normal axes; its docstrings give each behaviour's source.
-`OPERATORS` names the models (`SimConfig.operator`, `ammt sim --operator`); a model is an
+`sim_backends.operators.OPERATORS` names the models (`SimConfig.operator`, `ammt sim
+--operator`); a model is an
 `OperatorModel`: `sample(rng)` draws a subject, `build(subject, task, plan_dt, params)`
 makes the operator the simulated station drives.
 """
@@ -612,7 +613,7 @@ class OperatorModel:
     """A family of virtual subjects: `sample` draws a subject from the rng; `build` makes
     the operator who does `task` (planning every `plan_dt` s) with `params` (the model's
     options, `params_allowed`; picklable values). Subclass and add an instance to
-    `OPERATORS`."""
+    `sim_backends.operators.OPERATORS`."""
 
     name: str = ""
     subject_type: type = object
@@ -678,9 +679,3 @@ class V2Model(OperatorModel):
     ) -> SimOperatorV2:
         self.check_params(params)
         return SimOperatorV2(subject, task, plan_dt, **(params or {}))
-
-
-OPERATORS: dict[str, OperatorModel] = {"v1": V1Model(), "v2": V2Model()}
-"""The operator models by name (`SimConfig.operator`, `ammt sim --operator`)."""
-
-import sim_backends.explorer  # noqa: E402,F401  registers OPERATORS["explorer"] (issue 12, JND)

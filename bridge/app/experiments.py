@@ -27,7 +27,7 @@ from bridge.control.params import ControlParams, Scheme
 from bridge.sim import SimConfig, simulate
 from bridge.sim.output import plot_run, write_csv
 from bridge.sim.pool import map_runs
-from sim_backends.operator import OPERATORS
+from sim_backends.operators import OPERATORS
 
 CONTACT_DELAYS_MS = (0.0, 50.0, 250.0)
 
@@ -48,7 +48,7 @@ def _numeric_fields(cls: type) -> list[str]:
 
 
 def _subject_type(operator: str) -> type:
-    """The subject dataclass of an operator model (`sim_backends.operator.OPERATORS`)."""
+    """The subject dataclass of an operator model (`sim_backends.operators.OPERATORS`)."""
     return OPERATORS[operator].subject_type
 
 

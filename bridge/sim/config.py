@@ -18,7 +18,7 @@ from bridge.wire.link import LinkSettings
 from bridge.wire.units import MASTER_RATE_HZ, SLAVE_RATE_HZ
 from sim_backends.drivers import SLAVES
 from sim_backends.environments import Environment
-from sim_backends.operator import OPERATORS
+from sim_backends.operators import OPERATORS
 
 COLUMNS = (
     "t_s",
@@ -78,7 +78,7 @@ class SimConfig:
     virtual slave (x_s = x_sd, noise-free f_e, and in the adaptive scheme's force mode
     f_e = f_sd through an exact force servo on the object's static law)."""
     operator: str = "v1"
-    """The virtual operator model (`sim_backends.operator.OPERATORS`): "v1", the visual
+    """The virtual operator model (`sim_backends.operators.OPERATORS`): "v1", the visual
     force regulator of issue 2; "v2", felt-force regulation, motor noise, tremor, a coupled
     hand impedance (`SubjectV2`)."""
     operator_params: dict | None = None

@@ -39,7 +39,7 @@ from sim_backends.drivers import (
     ideal_force_servo,
 )
 from sim_backends.environments import make_environment
-from sim_backends.operator import OPERATORS
+from sim_backends.operators import OPERATORS
 
 
 def _open_log(

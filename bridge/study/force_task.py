@@ -10,7 +10,7 @@ operator holds the target. The paper tests normality (Kolmogorov-Smirnov), compa
 schemes per delay (Wilcoxon signed-rank, Tables 1-2) and correlates each error with delay
 (Spearman, Tables 3-4); Fig. 16 shows medians and interquartile ranges.
 
-Here every subject is a virtual one (`sim_backends.operator.OPERATORS`: seed k is subject
+Here every subject is a virtual one (`sim_backends.operators.OPERATORS`: seed k is subject
 k, the same subject in every condition, as the paper's within-subject design), the slave
 is the ideal one by default, and every run is one `bridge.sim.simulate` of the slide task.
 
@@ -194,7 +194,7 @@ class ForceTaskConfig:
             return
         import numpy as np
 
-        from sim_backends.operator import OPERATORS
+        from sim_backends.operators import OPERATORS
 
         rng = np.random.default_rng(np.random.SeedSequence(self.seed).spawn(1)[0])
         subject = OPERATORS[self.operator].sample(rng)

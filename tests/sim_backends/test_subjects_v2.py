@@ -20,11 +20,11 @@ from bridge.wire.units import MM
 from sim_backends.drivers import SimHapticStation, draw_subject
 from sim_backends.environments import ENVIRONMENTS, make_environment
 from sim_backends.operator import (
-    OPERATORS,
     V2_RANGES,
     SimOperatorV2,
     SubjectV2,
 )
+from sim_backends.operators import OPERATORS
 
 PLAN_DT = 1e-3
 

@@ -25,7 +25,7 @@ from bridge.sim.output import plot_run, write_csv, write_summary
 from bridge.wire.config import ConfigError, build, load_toml, show
 from sim_backends.drivers import SLAVES
 from sim_backends.environments import ENVIRONMENTS
-from sim_backends.operator import OPERATORS
+from sim_backends.operators import OPERATORS
 
 if TYPE_CHECKING:
     from bridge.app.cli.common import Subparsers
