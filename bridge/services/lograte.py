@@ -23,7 +23,7 @@ independent.
 
 `limit_repeats(handler)` installs one on a handler (the services' stderr handler,
 `bridge.services.common.setup_logging`; the servo's pipe handler,
-`bridge.services.servo.servo_main`), so every logger that reaches the handler benefits.
+`bridge.services.servo_entry.servo_main`), so every logger that reaches the handler benefits.
 """
 
 from __future__ import annotations

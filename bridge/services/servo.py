@@ -45,6 +45,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from bridge.services.servo_entry import servo_main
 from bridge.services.servo_proc import (
     BEAT_NS,
     FAILED,
@@ -54,7 +55,6 @@ from bridge.services.servo_proc import (
     STARTING,
     STATE_NAMES,
     ServoSpec,
-    servo_main,
     stall_notice_ns,
 )
 from bridge.services.shm import Channel, Layout

@@ -1,7 +1,7 @@
-"""The servo process's side of a service: what it is started with (`ServoSpec`), its entry
-point (`servo_main`), its logging into the network process, and what the master's and the
-slave's loops share (`ServoRole`): the wait for go, the real-time set-up, the view of the
-network process (`NetworkView`) and the rules by which a loop ends.
+"""The servo process's side of a service: what it is started with (`ServoSpec`), its logging
+into the network process, and what the master's and the slave's loops share (`ServoRole`):
+the wait for go, the real-time set-up, the view of the network process (`NetworkView`) and
+the rules by which a loop ends. Its entry point is `bridge.services.servo_entry`.
 
 Why a process: the haptic loop shares nothing with Zenoh's callbacks, the link shim's thread
 and the recorder but a block of shared memory (`bridge.services.shm`). In one process those
@@ -24,7 +24,6 @@ import dataclasses
 import gc
 import logging
 import os
-import signal
 import sys
 import threading
 import time
@@ -36,7 +35,6 @@ from bridge.services.shm import Channel, Layout
 from bridge.services.stall import End, StallWatch
 from bridge.wire.clock import SHIFT_NS
 from bridge.wire.messages import thread_packer
-from devices.interfaces import DeviceError
 
 log = logging.getLogger("ammt.servo")
 
@@ -103,55 +101,6 @@ class PipeLogHandler(logging.Handler):
             self.dropped += 1
 
 
-def servo_main(spec: ServoSpec) -> None:
-    """The servo process's entry point (spawned)."""
-    role_name = f"{spec.role}-servo"
-    if spec.log_fd is not None:
-        fd = spec.log_fd.fileno()
-        os.set_blocking(fd, False)
-        from bridge.services.lograte import limit_repeats
-
-        h = PipeLogHandler(fd)
-        h.setFormatter(
-            logging.Formatter(
-                f"ammt-{role_name} %(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S"
-            )
-        )
-        root = logging.getLogger()
-        root.handlers[:] = [limit_repeats(h)]
-        root.setLevel(logging.DEBUG if spec.verbose else logging.INFO)
-    else:
-        from bridge.services.common import setup_logging
-
-        setup_logging(role_name, spec.verbose)
-    stop = {"signal": 0}
-
-    def on_signal(signum, frame):  # noqa: ARG001
-        stop["signal"] = signum
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    role_cls = servo_role(spec.role)
-    ch = Channel(role_cls.layout(), spec.shm_name)
-    wake = spec.wake_fd.fileno()
-    os.set_blocking(wake, False)
-    role = role_cls(spec, ch, wake, stop)
-    code = 0
-    try:
-        role.run()
-    except BaseException as e:  # noqa: BLE001 - reported to the network, then re-raised
-        code = 1
-        msg = str(e) if isinstance(e, DeviceError) else f"{type(e).__name__}: {e}"
-        with contextlib.suppress(Exception):
-            ch.write_extras({**role.extras, "error": f"servo: {msg}"})
-            role.write_status(FAILED)
-        if not isinstance(e, (DeviceError, KeyboardInterrupt)):
-            log.exception("the servo failed")
-    finally:
-        ch.close()
-    sys.exit(code)
-
-
 STALL_NOTICE_NS = 200_000_000
 """A sibling without progress for this long (or the watchdog's timeout, if longer) is
 stalled: counted and logged. Shorter gaps are ordinary scheduling on a loaded machine (the
@@ -162,19 +111,6 @@ arrival watchdog fails safe on its own timeout either way."""
 def stall_notice_ns(wd: Any) -> int:
     """When a sibling's silence counts as a stall, for `[watchdog]` settings `wd`."""
     return max(STALL_NOTICE_NS, int(wd.timeout_ms * 1e6))
-
-
-def servo_role(name: str) -> type[ServoRole]:
-    """The loop of role `name` ("master", "slave")."""
-    if name == "master":
-        from bridge.services.master_servo import MasterServo
-
-        return MasterServo
-    if name == "slave":
-        from bridge.services.slave_servo import SlaveServo
-
-        return SlaveServo
-    raise ValueError(f"no servo role {name!r}")
 
 
 class ServoRole:
