@@ -174,6 +174,56 @@ def check_layers(root: Path) -> list[Violation]:
     return out
 
 
+def import_circles(root: Path) -> list[list[str]]:
+    """Every set of our modules that import one another in a circle (Tarjan's strongly
+    connected components of the import graph, imports at any depth counted as for the
+    layers), each sorted, the sets sorted."""
+    graph: dict[str, set[str]] = {}
+    for top in ROOTS:
+        for path in sorted((root / top).rglob("*.py")):
+            if "__pycache__" in path.parts:
+                continue
+            module = module_name(root, path)
+            try:
+                found = imports_of(root, path)
+            except ValueError:
+                found = []  # check_layers reports it
+            graph[module] = {t for _, t in found if t != module}
+    for module in graph:
+        graph[module] &= graph.keys()
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            part = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                part.append(w)
+                if w == v:
+                    break
+            if len(part) > 1:
+                circles.append(sorted(part))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(circles)
+
+
 # ------------------------------------------------------------------ the checker itself
 
 
@@ -380,3 +430,29 @@ def test_the_source_tree_respects_the_layers():
         assert (REPO / top / "__init__.py").is_file(), top
     violations = check_layers(REPO)
     assert not violations, "layer violations:\n" + "\n".join(map(str, violations))
+
+
+def test_circles_are_found_within_a_layer_too(tmp_path):
+    """Two modules of one layer that import each other (one of them inside a function, as
+    a circle is usually hidden), and a third pair through a package's __init__."""
+    write_tree(
+        tmp_path,
+        {
+            **PACKAGES,
+            "sim_backends/a.py": "from sim_backends.b import B\nA = 1\n",
+            "sim_backends/b.py": "B = 2\n\n\ndef late():\n    from sim_backends import a\n",
+            "bridge/app/cli.py": "from bridge.app.demo import run\n",
+            "bridge/app/demo.py": "def run():\n    from bridge.app.cli import main\n",
+            "bridge/control/x.py": "from bridge.wire.units import MM\n",
+        },
+    )
+    assert check_layers(tmp_path) == []  # no layer rule is broken: only the circles
+    assert import_circles(tmp_path) == [
+        ["bridge.app.cli", "bridge.app.demo"],
+        ["sim_backends.a", "sim_backends.b"],
+    ]
+
+
+def test_the_source_tree_has_no_import_circle():
+    circles = import_circles(REPO)
+    assert not circles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in circles)

@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -290,15 +291,13 @@ def check_demo(
     slave_config: str | None = None,
     extra_master: list[str] | None = None,
     extra_slave: list[str] | None = None,
+    *,
+    service_config: Callable[[str, list[str]], Any],
 ) -> None:
-    """Load the slave's and the master's configs as their processes will (their command
-    lines parsed, the flags applied, the registry's checks), and the stand-ins' when the slave
-    config wants them: `ConfigError` before anything starts, nothing written, no socket."""
-    import contextlib
-    import io
-
-    from bridge.app.cli import build_parser
-    from bridge.app.cli.services import load_service_config
+    """Load the slave's and the master's configs as their processes will, and the
+    stand-ins' when the slave config wants them: `ConfigError` before anything starts,
+    nothing written, no socket. `service_config(role, argv)` is the config `ammt <role>
+    argv` runs with (the app's: `bridge.app.cli.services.service_config_of`)."""
     from bridge.wire.config import ConfigError
 
     slave_args, master_args = _service_args(
@@ -316,22 +315,12 @@ def check_demo(
         extra_master,
         extra_slave,
     )
-    parser = build_parser()
     cfgs = {}
     for role, argv in (("slave", slave_args), ("master", master_args)):
-        err = io.StringIO()
         try:
-            with contextlib.redirect_stderr(err):
-                args = parser.parse_args([role, *argv])
-        except SystemExit:
-            last = (err.getvalue().strip().splitlines() or ["bad arguments"])[-1]
-            raise ConfigError(f"the {role}'s command line: {last}") from None
-        try:
-            cfgs[role] = load_service_config(args, role)
-        except ConfigError as e:
-            raise ConfigError(
-                f"the {role}'s config: {e}", detail=f"the {role}'s {e.detail}"
-            ) from None
+            cfgs[role] = service_config(role, argv)
+        except ConfigError as e:  # "command line: ..." or "config: ..."
+            raise ConfigError(f"the {role}'s {e}", detail=f"the {role}'s {e.detail}") from None
     if slave_config and _wants_standins(slave_config):
         robot, sensor = cfgs["slave"].robot.driver, cfgs["slave"].sensor.driver
         if robot != "fri" or sensor != "netft":
@@ -356,11 +345,14 @@ def run_demo(
     secure: bool = False,
     say=lambda s: print(s, file=sys.stderr, flush=True),
     progress: bool = False,
+    *,
+    service_config: Callable[[str, list[str]], Any],
 ) -> tuple[int, dict]:
     """Run the demo; returns (exit code, summary). Logs and per-service outputs go to out/.
     Both services' configs are checked first (`check_demo`: `ConfigError`, nothing started).
     `secure`: a fresh CA and certificates in out/certs (`ammt certs init`), the link TLS
-    with mutual authentication and access control."""
+    with mutual authentication and access control. `service_config`: as in
+    `check_demo`."""
     settings: dict[str, Any] = dict(
         scheme=scheme,
         delay_ms=delay_ms,
@@ -373,7 +365,7 @@ def run_demo(
         extra_master=extra_master,
         extra_slave=extra_slave,
     )
-    check_demo(**settings)
+    check_demo(**settings, service_config=service_config)
     out.mkdir(parents=True, exist_ok=True)
     from bridge.wire.auth import generate_key
 

@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 import errno
 import sys
-from typing import NoReturn
 
 from bridge import __version__
 from bridge.app.cli import devices, logs, services, sim
+from bridge.app.cli.common import Parser
 from bridge.app.cli.devices import cmd_devices
 from bridge.app.cli.logs import cmd_log, cmd_record, cmd_replay, cmd_report
 from bridge.app.cli.services import cmd_demo, cmd_query, cmd_service, cmd_standins
@@ -37,18 +37,6 @@ __all__ = [
     "cmd_standins",
     "main",
 ]
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse's parser whose error about an option's value is one line, naming the flag
-    and where its help is (argparse prints the whole usage first: 7-9 lines for a bad
-    number); other errors (an unknown option, a missing argument) keep the usage, which
-    shows the right spelling. Every subcommand's parser is one of these."""
-
-    def error(self, message: str) -> NoReturn:
-        if message.startswith("argument ") and ": " in message:
-            self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-        super().error(message)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,7 +11,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Any, NoReturn, TypeVar
 
 from bridge.wire.config import ConfigError, describe_range, show
 
@@ -422,3 +422,40 @@ def check_flags(
             raise ConfigError(f"argument {flags[dest]}: {e.detail}", detail=e.detail) from None
     names = ", ".join(flags[d] for d in given)
     raise ConfigError(f"{first} (with {names})", detail=first.detail) from None
+
+
+DEFAULT_TOOL_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where `ammt status`, `link`, `record` and `replay` connect unless told: the README's slave
+(peer set-up) or router on this machine."""
+ALL_ROLES = ("master", "slave")
+WILDCARDS = ("all", "*")
+
+
+def tool_transport(args: argparse.Namespace, pair: str = "demo") -> Any:
+    """The `TransportConfig` of a tool (status, link, record, replay): a client of the
+    --connect endpoint (the slave's or a router's), or what --mode and --listen say; a bad
+    value is a `ConfigError`."""
+    from bridge.net.security import SecurityConfig
+    from bridge.net.transport import TOOL_MODE, TransportConfig
+
+    listen = tuple(getattr(args, "listen", None) or ())
+    mode = args.mode or ("peer" if listen else TOOL_MODE)
+    connect = tuple(args.connect or (() if listen else (DEFAULT_TOOL_ENDPOINT,)))
+    try:
+        o = security_overrides(args)
+        sec = SecurityConfig(o.get("ca", ""), o.get("cert", ""), o.get("key", ""))
+        return TransportConfig(pair=pair, mode=mode, listen=listen, connect=connect, security=sec)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse's parser whose error about an option's value is one line, naming the flag
+    and where its help is (argparse prints the whole usage first: 7-9 lines for a bad
+    number); other errors (an unknown option, a missing argument) keep the usage, which
+    shows the right spelling. Every subcommand's parser is one of these."""
+
+    def error(self, message: str) -> NoReturn:
+        if message.startswith("argument ") and ": " in message:
+            self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        super().error(message)

@@ -90,7 +90,7 @@ def cmd_log(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from bridge.app.cli.services import tool_transport
+    from bridge.app.cli.common import tool_transport
     from bridge.logs.bus_record import record
     from bridge.logs.session import WIRE_TOPICS
     from bridge.net.transport import TransportError
@@ -168,7 +168,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             raise ConfigError(str(e)) from None
         print(json.dumps(r, indent=2) if args.json else resim.format_resim(r))
         return 0 if r["identical"] else 1
-    from bridge.app.cli.services import tool_transport
+    from bridge.app.cli.common import tool_transport
     from bridge.logs.reader import read_log
     from bridge.net.transport import TransportError, open_session
     from bridge.services.common import stop_on_signals

@@ -14,7 +14,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from bridge.app.cli.common import (
+    ALL_ROLES,
+    DEFAULT_TOOL_ENDPOINT,
     TOOL_MODE_DEFAULT,
+    WILDCARDS,
+    Parser,
     TypedFlag,
     add_mode_arg,
     add_output_dir_arg,
@@ -27,6 +31,7 @@ from bridge.app.cli.common import (
     remove_if_empty,
     security_overrides,
     tool_key,
+    tool_transport,
     typed_flag,
 )
 from bridge.control.params import Scheme
@@ -288,6 +293,28 @@ def load_service_config(args: argparse.Namespace, role: str) -> Any:
     )
 
 
+def service_config_of(role: str, argv: list[str]) -> Any:
+    """The config `ammt <role> argv` runs with (`bridge.app.demo.check_demo` loads the
+    demo's two services' with it). A `ConfigError` says "command line: ..." for arguments
+    the parser refuses, "config: ..." (its detail unchanged) for a bad config."""
+    import contextlib
+    import io
+
+    parser: argparse.ArgumentParser = Parser(prog="ammt")
+    _add_service_parser(parser.add_subparsers(dest="command"), role)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = parser.parse_args([role, *argv])
+    except SystemExit:
+        last = (err.getvalue().strip().splitlines() or ["bad arguments"])[-1]
+        raise ConfigError(f"command line: {last}") from None
+    try:
+        return load_service_config(args, role)
+    except ConfigError as e:
+        raise ConfigError(f"config: {e}", detail=e.detail) from None
+
+
 def cmd_service(args: argparse.Namespace) -> int:
     """ammt master / ammt slave."""
     from bridge.app import registry
@@ -508,7 +535,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     def check(files: dict[str, Any]) -> None:
         """Both services' configs, as the two processes will load them, before either
         starts."""
-        check_flags(lambda ns: check_demo(**demo_kwargs(ns, files)), args, flags)
+        check_flags(
+            lambda ns: check_demo(**demo_kwargs(ns, files), service_config=service_config_of),
+            args,
+            flags,
+        )
 
     if args.config:
         with (
@@ -531,6 +562,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 secure=args.secure,
                 say=say,
                 progress=not args.json and sys.stderr.isatty(),
+                service_config=service_config_of,
             )
         except BaseException:  # nothing ran: the copies go, and with them the empty OUT
             for key in ("master_config", "slave_config"):
@@ -554,31 +586,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if rc != 0:
         print(f"ammt demo: failed (exit {rc}); the services' logs are in {out}", file=sys.stderr)
     return rc
-
-
-DEFAULT_TOOL_ENDPOINT = "tcp/127.0.0.1:7447"
-"""Where `ammt status`, `link`, `record` and `replay` connect unless told: the README's slave
-(peer set-up) or router on this machine."""
-ALL_ROLES = ("master", "slave")
-WILDCARDS = ("all", "*")
-
-
-def tool_transport(args: argparse.Namespace, pair: str = "demo") -> Any:
-    """The `TransportConfig` of a tool (status, link, record, replay): a client of the
-    --connect endpoint (the slave's or a router's), or what --mode and --listen say; a bad
-    value is a `ConfigError`."""
-    from bridge.net.security import SecurityConfig
-    from bridge.net.transport import TOOL_MODE, TransportConfig
-
-    listen = tuple(getattr(args, "listen", None) or ())
-    mode = args.mode or ("peer" if listen else TOOL_MODE)
-    connect = tuple(args.connect or (() if listen else (DEFAULT_TOOL_ENDPOINT,)))
-    try:
-        o = security_overrides(args)
-        sec = SecurityConfig(o.get("ca", ""), o.get("cert", ""), o.get("key", ""))
-        return TransportConfig(pair=pair, mode=mode, listen=listen, connect=connect, security=sec)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
 
 
 def cmd_query(args: argparse.Namespace) -> int:
