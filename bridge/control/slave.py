@@ -15,8 +15,8 @@ Adaptive scheme (Sec. III, Fig. 4 and 5):
     to zero and back; or the device's forces are off), the slave in FORCE follows the
     scaled command down (never a force the handle does not render) but no lower than a
     touch (`TOUCH_F_SN`): it stays on the object, lightly, instead of retracting off
-    it (measured before: 33 mm back, then a 7 N push and a 25 mm fall of the hand when the
-    slave was heard again), and its force comes back with the scale, without a step. A low
+    it (a retracted slave coming back is a push of several newtons and a fall of the hand,
+    tests/sim/test_outages.py), and its force comes back with the scale, without a step. A low
     f_e is not a release while the scale is below 1, and for `REGAIN_NS` after it is back
     at 1 only a command below f_sn releases.
   - In HOLD_RELEASE, a master that goes on deeper by `REPRESS_M` than at the release is

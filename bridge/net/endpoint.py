@@ -97,8 +97,8 @@ class Endpoint:
         before it touches anything. Then this one's liveliness token is declared.
 
         With the pair key, presence is proven: another process of the role counts only if
-        it answers a sealed status query with a sealed reply (measured before: an
-        outsider's bare liveliness token kept the real master from starting). A token
+        it answers a sealed status query with a sealed reply (otherwise an outsider's bare
+        liveliness token would keep the real master from starting). A token
         without such an answer is logged and ignored. Without a key there is nothing to
         prove with, and a token counts."""
 

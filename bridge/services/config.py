@@ -105,11 +105,12 @@ class WatchdogConfig:
     handle renders (never more). What the silence takes away is confirmation: new
     stiffnesses, and news that the slave left the contact. So the bound is how long an
     operator may feel a contact nobody confirms. A ramp-down while the operator presses is
-    a fall of the hand (measured before this: 25 mm after a 2 s s2m cut), so the bound
+    a fall of the hand (tens of mm for a 2 s s2m cut), so the bound
     must cover the outages a lab sees in ordinary use: a 2 s one-way cut (issue 24's test)
     and a 3 s stall of a network process (its SIGSTOP test), plus a loaded machine's late
-    arrivals (heartbeats 600 ms late were measured): 5 s. Past that the master ramps down;
-    a longer stall (the issue's 10 s one) is one the handle tells the operator about."""
+    arrivals (heartbeats up to 600 ms late on 2 cores at load 14): 5 s. Past that the
+    master ramps down; a longer stall (the issue's 10 s one) is one the handle tells the
+    operator about."""
 
     def __post_init__(self) -> None:
         for k in ("timeout_ms", "ramp_ms", "resume_ms"):

@@ -230,9 +230,7 @@ class ServoRole:
         the CPU as configured (`realtime`), the I/O threads of `devices` (open) one below it
         (`raise_io_threads`); the shorter spin when FIFO was granted. The
         collection comes first: a full collection at FIFO priority on the CPU the other
-        servo runs on holds that servo off it for as long as it takes (one demo before this
-        order had the slave's loop 8.7 ms late as the master's servo started; none of four
-        after)."""
+        servo runs on holds that servo off it for as long as it takes (milliseconds)."""
         thread_packer()  # this thread's wire encoder made now, not in the first tick
         # asked before the servo is at FIFO: a driver that fails here leaves nothing raised
         io = [t for d in devices for t in d.io_threads()]

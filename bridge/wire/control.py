@@ -2,8 +2,8 @@
 
 With a pair key a service answers a status or link query only when the request is sealed
 with the key, and seals its reply, so that nobody outside the pair can read its state or
-change its link (measured before: an outsider's `loss=1` on s2m for 2 s made the slave
-retract 33 mm off the object), and a tool knows it talks to the real service.
+change its link (an outsider's `loss=1` on s2m would otherwise take the slave's news
+from the master), and a tool knows it talks to the real service.
 
 A request is msgpack `[1, purpose, t_ns, nonce, body]` with the MAC of context
 `<purpose>-request` (`bridge.wire.auth`); `t_ns` is the sender's wall clock and `nonce` 16
