@@ -127,6 +127,7 @@ def test_an_outsider_can_neither_read_nor_cut_a_keyed_pair(pair_factory, tmp_pat
         assert link is not None and link["loss"] == 0.0, link
         assert link["delay_ms"] == 20.0, link
         s = pair.status(role)
+        assert s is not None and "control_plane" in s, s  # an error reply says which
         assert s["control_plane"]["authenticated"]
         refused = s["control_plane"]["refused"]
         assert refused.get("link:mac", 0) >= 60 and refused.get("status:mac", 0) >= 20, refused
