@@ -36,7 +36,6 @@ class LogRun:
     complete: bool
     meta: dict
     delays: dict[str, np.ndarray]
-    control: dict
     tick_t_ns: np.ndarray
     """Every tick's time (the loop's periods), not only the series' rows."""
 
@@ -220,7 +219,6 @@ def _master_run(msgs: list, meta: dict, complete: bool, tk: dict) -> LogRun:
         complete=complete,
         meta=meta,
         delays=delays,
-        control=control,
         tick_t_ns=t_all,
     )
 

@@ -147,14 +147,19 @@ CONFIG_FLAGS = (
 --connect, --key, the TLS files and --set, in `_service_overrides`)."""
 
 
+@functools.cache
+def _default_config(role: str) -> Any:
+    """The master's or slave's built-in config (made once: every parser build reads it)."""
+    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
+
+    return (MasterServiceConfig if role == "master" else SlaveServiceConfig)()
+
+
 def _config_default(role: str, table: str, key: str) -> str:
     """A service config's default for [table] key, as a user writes it."""
     from enum import Enum
 
-    from bridge.services.config import MasterServiceConfig, SlaveServiceConfig
-
-    cfg = (MasterServiceConfig if role == "master" else SlaveServiceConfig)()
-    v = getattr(getattr(cfg, table), key)
+    v = getattr(getattr(_default_config(role), table), key)
     if isinstance(v, Enum):
         v = v.value
     if isinstance(v, (tuple, list)):
